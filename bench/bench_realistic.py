@@ -1,6 +1,6 @@
 """Accuracy under the conditions of a real cell (the realistic suite), and what the confidence predicts.
 
-    .venv/bin/python bench/bench_realistic.py [--suite accuracy|confidence|tabletop] [--seeds held-out|tuning]
+    .venv/bin/python bench/bench_realistic.py [--suite accuracy|confidence|tabletop] [--seeds held-out|tuning|700-723]
                                               [--limit N] [--jobs 2] [--fit]
 
 ``--suite accuracy`` (default), each scene of ``stages/sim/realistic_suite.py``:
@@ -17,9 +17,12 @@ every scene >= 0.94; shape IoU mean >= 0.985, every scene >= 0.97; centre error
 ``--suite confidence``: the confidence suite (``confidence_case``: realistic
 scenes, poses off by 0.5 deg / 0.5 %, spoilt masks, one view's silhouette wrong,
 two views, grey and white objects, objects no single superquadric describes)
-and separately three views within 25 deg. Checks: confidence >= 0.7 on every
-scene with IoU >= 0.95, <= 0.3 on the L-shapes and two parts, Spearman rank
-correlation with the IoU >= 0.6. ``--fit`` refits the logistic model on the
+and separately three views within 25 deg and thin objects (plates, discs, flat
+bars). Checks: confidence >= 0.7 on every scene with IoU >= 0.95, <= 0.3 on the
+L-shapes and two parts, Spearman rank correlation with the IoU >= 0.6; on the
+thin objects, whose IoU the cameras' unseen position error decides, the mean
+confidence within 0.15 of the share that reaches IoU 0.9, and no confidence of
+0.8 or more below it. ``--fit`` refits the logistic model on the
 chosen seeds (do it on the tuning seeds) and prints its coefficients.
 
 ``--suite tabletop``: two views of a 16x6x21 cm box standing on a table, 0.55 m
@@ -124,7 +127,7 @@ def run_confidence(seeds, args):
 
     print(f"confidence suite, {args.seeds} seeds ({len(seeds)} per group), default options")
     print(f"{'group':<22}{'seed':>5} {'kind':<13}{'IoU':>7}{'conf':>7}")
-    groups = rs.CONFIDENCE_GROUPS + ("narrow views",)
+    groups = rs.CONFIDENCE_GROUPS + rs.CONFIDENCE_APART
     work = [(g, s) for g in groups for s in seeds]
     rows = list(_each(confidence_seed, work, args.jobs, _print_confidence))
     if args.dump:
@@ -132,13 +135,14 @@ def run_confidence(seeds, args):
 
         with open(args.dump, "w") as f:
             json.dump(rows, f)
-    main = [r for r in rows if r["group"] != "narrow views"]
+    main = [r for r in rows if r["group"] not in rs.CONFIDENCE_APART]
     iou = np.array([r["iou"] for r in main])
     conf = np.array([r["confidence"] for r in main])
     good = iou >= 0.95
     not_one = np.array([r["kind"] in ("L-shape", "two parts") for r in main])
     rho = spearmanr(conf, iou).correlation
-    print(f"\n{len(main)} scenes in the confidence suite ({args.seeds} seeds), and {len(rows) - len(main)} with narrow views")
+    print(f"\n{len(main)} scenes in the confidence suite ({args.seeds} seeds), and {len(rows) - len(main)} "
+          f"checked apart (narrow views, thin objects)")
     for g in rs.CONFIDENCE_GROUPS:
         sel = [r for r in main if r["group"] == g]
         print(f"  {g:<22} IoU {np.mean([r['iou'] for r in sel]):.3f} (min {min(r['iou'] for r in sel):.3f})  "
@@ -148,6 +152,14 @@ def run_confidence(seeds, args):
     if narrow:
         print(f"  {'narrow views':<22} IoU {np.mean([r['iou'] for r in narrow]):.3f} (min {min(r['iou'] for r in narrow):.3f})  "
               f"confidence max {max(r['confidence'] for r in narrow):.2f}  (not observable: capped at 0.5)")
+    thin = [r for r in rows if r["group"] == "thin"]
+    if thin:
+        ti, tc = np.array([r["iou"] for r in thin]), np.array([r["confidence"] for r in thin])
+        share = float(np.mean(ti >= 0.9))
+        worst = float(tc[ti < 0.9].max()) if (ti < 0.9).any() else 0.0
+        print(f"  {'thin':<22} IoU {ti.mean():.3f} (min {ti.min():.3f})  confidence mean {tc.mean():.2f} where "
+              f"{share:.0%} reach IoU 0.9 -> {'met' if abs(tc.mean() - share) <= 0.15 else 'NOT met'} (within 0.15); "
+              f"max {worst:.2f} below IoU 0.9 -> {'met' if worst < 0.8 else 'NOT met'} (< 0.8)")
     print(f"confidence >= 0.7 on every scene with IoU >= 0.95: min {conf[good].min():.2f} over {good.sum()} scenes "
           f"-> {'met' if conf[good].min() >= 0.7 else 'NOT met'}")
     print(f"confidence <= 0.3 on the L-shapes and two parts: max {conf[not_one].max():.2f} over {not_one.sum()} "
@@ -245,14 +257,23 @@ def _each(fn, work, jobs, show):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--suite", choices=("accuracy", "confidence", "tabletop"), default="accuracy")
-    ap.add_argument("--seeds", choices=("held-out", "tuning"), default="held-out")
+    ap.add_argument("--seeds", default="held-out",
+                    help="held-out, tuning, or fresh seeds such as 700-723 or 700,705 (scenes nobody has looked at)")
     ap.add_argument("--limit", type=int, default=None, help="only the first N seeds of the set")
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--no-exact", action="store_true", help="accuracy: skip the exact-pose comparison run")
     ap.add_argument("--fit", action="store_true", help="confidence: refit the model on these seeds")
     ap.add_argument("--dump", metavar="FILE", help="write every row (with the confidence's features) as JSON")
     args = ap.parse_args()
-    seeds = list(SEEDS[args.suite][args.seeds])[: args.limit]
+    if args.seeds in SEEDS[args.suite]:
+        seeds = list(SEEDS[args.suite][args.seeds])
+    else:
+        try:
+            seeds = [s for part in args.seeds.split(",")
+                     for lo, _, hi in [part.partition("-")] for s in range(int(lo), int(hi or lo) + 1)]
+        except ValueError:
+            ap.error(f"--seeds: expected held-out, tuning or a list such as 700-723, not {args.seeds!r}")
+    seeds = seeds[: args.limit]
     {"accuracy": run_accuracy, "confidence": run_confidence, "tabletop": run_tabletop}[args.suite](seeds, args)
 
 

@@ -17,7 +17,7 @@ look from nearly one direction; see ``view_coverage``).
 
 ``confidence`` is the estimated **probability that the volumetric IoU between
 the superquadric and the true object is at least 0.9**. It is a logistic model
-of four measurable things,
+of four measurable things, times a factor for the position error (below),
 
     confidence = 1 / (1 + exp(-z)) (halved when view_coverage < 0.2)
     z = B0 + B_RECALL log(1 - worst recall + 0.001)
@@ -40,8 +40,16 @@ worst still agreeing) is usually that view's segmentation, which the robust fit
 ignores; cameras corrected far beyond their prior mean the object's position
 is as uncertain; two views cannot tell a round cross-section from a square one.
 With every view from nearly one direction the depth is not observable at all,
-so the confidence is halved there whatever else agrees. ``reconstruct`` warns
-below 0.5.
+so the confidence is halved there whatever else agrees.
+
+The result is multiplied by the chance that the position error the cameras
+leave (which no view shows) keeps the IoU at 0.9 (``position_factor``): about 1
+for anything more than a few centimetres thick at the usual distances, well
+under 1 for a plate or a disc a few millimetres thick, whose IoU a millimetre of
+position error halves. On the confidence suite's thin group (plates, discs, flat
+bars 3-15 % as thick as long; seeds 0-23 and 600-611, on which CENTRE_K was
+chosen) the mean confidence is 0.48 where 44 % reach IoU 0.9 (without the
+factor: 0.88). ``reconstruct`` warns below 0.5.
 """
 
 from __future__ import annotations
@@ -54,6 +62,8 @@ from stages.geometry.rasterize import fill_polygons
 from stages.refine import outline_polygon
 
 WARN_BELOW = 0.5
+IOU_SHIFT_MARGIN = 0.105   # a shift of 0.105 half-sizes along one axis leaves IoU 0.9
+CENTRE_K = 0.5             # the position error per axis over the cameras' RMS pose sigma (see position_spread)
 NARROW_BELOW = 0.2          # view coverage below which the depth is not observable (views within ~30 deg)
 # the logistic model of P(IoU >= 0.9); fitted on the confidence suite's tuning seeds (0-11), ridge 0.5
 B0, B_RECALL, B_SECOND, B_CAMERAS, B_TWO = -8.2603, -1.3131, -0.9804, -1.3683, -2.3741
@@ -108,7 +118,45 @@ def confidence_from(features):
     p = 1.0 / (1.0 + math.exp(-max(min(z, 50.0), -50.0)))
     if features["view_coverage"] < NARROW_BELOW:
         p *= 0.5
-    return p
+    return p * position_factor(features.get("position_spread", 0.0))
+
+
+def position_factor(spread):
+    """The chance that the object's position error alone keeps the IoU at 0.9 or more.
+
+    Shifting a solid by d along an axis of half-size a leaves IoU = (2a - d) / (2a + d),
+    0.9 at d = 0.105 a; over all three axes the IoU lost is about sum_i |d_i| / a_i.
+    ``spread`` is the standard deviation of that sum (``position_spread``), so the
+    chance is erf(0.105 / (sqrt(2) spread)): 1 for anything thick, and the reason a
+    5 mm plate is not trusted as a 5 cm box is (a millimetre of camera position error,
+    which no view shows, moves it by a fifth of its thickness).
+    """
+    if not spread > 0:
+        return 1.0
+    return math.erf(IOU_SHIFT_MARGIN / (math.sqrt(2.0) * spread))
+
+
+def position_spread(x, poses, refine_info=None):
+    """The standard deviation of sum_i |d_i| / a_i for the position error d the cameras leave.
+
+    Each camera's pose prior (the refinement's, else the default 0.2 deg / 0.2 %)
+    moves what it sees by sigma_v = sqrt((rotation sigma * distance)^2 + shift
+    sigma^2); the object's position per axis is off by about CENTRE_K * RMS(sigma_v)
+    (measured on the realistic suite: 0.35-0.45 of it per axis, from the centre
+    error alone; 0.5 covers the thickness error that comes with it).
+    """
+    from stages.refine import DEFAULT_POSE_SIGMA
+
+    a = np.maximum(np.asarray(x[0:3], float), 1e-12)
+    centre = np.asarray(x[8:11], float)
+    dists = [float(np.linalg.norm(np.asarray(T)[:3, 3] - centre)) for T in poses]
+    prior = (refine_info or {}).get("camera_prior") or {}
+    if prior and len(prior) == len(dists):
+        sig = [math.hypot(math.radians(p["rotation_deg"]) * d, p["shift"]) for p, d in zip(prior.values(), dists)]
+    else:
+        deg, fraction = DEFAULT_POSE_SIGMA
+        sig = [d * math.hypot(math.radians(deg), fraction) for d in dists]
+    return float(CENTRE_K * math.sqrt(np.mean(np.square(sig))) * math.sqrt(np.sum(1.0 / a ** 2)))
 
 
 def quality_block(x, masks, views, poses=None, refine_info=None):
@@ -127,6 +175,7 @@ def quality_block(x, masks, views, poses=None, refine_info=None):
         "camera_correction_ratio": camera_ratio(refine_info),
         "views": len(views),
         "view_coverage": coverage,
+        "position_spread": position_spread(x, poses, refine_info),
     }
     return {
         "view_iou": iou,

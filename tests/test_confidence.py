@@ -137,3 +137,39 @@ def test_narrow_views_are_never_trusted_beyond_a_coin_flip():
     r = reconstruct_viewset(cap.views, ReconstructOptions(), masks=masks)
     assert r.quality["view_coverage"] < 0.2 and r.quality["confidence"] <= 0.5
     assert any("do not span 3D" in w for w in r.warnings)
+
+
+def test_the_position_factor_trusts_a_box_and_not_a_plate_a_few_millimetres_thick():
+    """A millimetre of camera position error (which no view shows) halves a 5 mm plate's IoU and
+    costs a 6 cm box almost nothing: the confidence's position factor says so, from the poses alone."""
+    from stages.confidence import position_factor, position_spread
+    from stages.geometry.poses import look_at
+
+    c = np.array([0.6, 0.1, 0.05])
+    poses = [look_at(c + 0.3 * np.array(d) / np.linalg.norm(d), c) for d in ([1, 0, 0.7], [-0.5, 0.87, 0.7], [-0.5, -0.87, 0.7])]
+    box = np.array([0.03, 0.025, 0.04, 0.1, 0.1, 0, 0, 0, *c])
+    plate = np.array([0.05, 0.04, 0.0025, 0.1, 0.1, 0, 0, 0, *c])
+    assert position_factor(position_spread(box, poses)) > 0.995
+    assert 0.2 < position_factor(position_spread(plate, poses)) < 0.5
+    # a tighter prior (a better-calibrated cell) trusts the plate more
+    prior = {f"v{i}": {"rotation_deg": 0.05, "shift": 0.0002} for i in range(3)}
+    assert position_factor(position_spread(plate, poses, {"camera_prior": prior})) > 0.85
+
+
+@pytest.mark.slow
+def test_thin_objects_get_the_odds_not_a_verdict():
+    """Plates, discs and flat bars (held-out seeds 600-611 of the thin group): their IoU is decided by
+    the cameras' position error, which no view shows, so the confidence must be the odds (measured: mean
+    0.53 where 8 of 12 reach IoU 0.9; at most 0.58 below 0.9). Before the position factor: 0.9 and more."""
+    from stages.sim.realistic_suite import accuracy_row, confidence_case
+
+    rows = []
+    for seed in range(600, 612):
+        cap, masks = confidence_case("thin", seed)
+        r = reconstruct_viewset(cap.views, ReconstructOptions(), masks=masks)
+        rows.append((accuracy_row(r.params, cap.scene.solid, 300_000)["iou"], r.quality["confidence"]))
+        print(f"\nthin {seed} {cap.doc['suite']['kind']:<9} IoU {rows[-1][0]:.3f} confidence {rows[-1][1]:.2f}")
+    iou, conf = np.array(rows).T
+    assert abs(conf.mean() - np.mean(iou >= 0.9)) <= 0.2
+    assert 0.45 <= conf.mean() <= 0.62
+    assert conf[iou < 0.9].max() <= 0.65

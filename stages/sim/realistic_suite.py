@@ -243,10 +243,29 @@ def _not_one_superquadric(kind, rng, size):
 
 
 NOT_ONE = ("L-shape", "two parts", "T-shape", "mug")
+THIN = ("plate", "disc", "flat bar")
+
+
+def _thin_object(kind, rng, size):
+    """A flat object (thickness 3-15 % of its largest size): the IoU punishes every fraction of a
+    millimetre of its thickness, which the silhouettes resolve to a pixel or so."""
+    t = size * rng.uniform(0.03, 0.15)
+    if kind == "plate":
+        return {"type": "box", "size": [size, size * rng.uniform(0.6, 1.0), t]}
+    if kind == "disc":
+        return {"type": "cylinder", "radius": size / 2, "height": t}
+    if kind == "flat bar":
+        return {"type": "box", "size": [size, size * rng.uniform(0.2, 0.4), t]}
+    raise ValueError(kind)
+
+
 CONFIDENCE_GROUPS = ("realistic", "pose 0.5 deg", "spoilt masks", "one bad view", "two views", "grey or white",
-                     "not one superquadric")   # and, checked apart (the depth is not observable there), "narrow views"
+                     "not one superquadric")
+# checked apart: with "narrow views" the depth is not observable, and the IoU of a "thin" object depends on
+# the cameras' position error, which no view shows; the confidence can only give the odds there
+CONFIDENCE_APART = ("narrow views", "thin")
 _GROUP_NUMBER = {g: i for i, g in enumerate(("realistic", "pose 0.5 deg", "spoilt masks", "one bad view", "two views",
-                                             "narrow views", "grey or white", "not one superquadric"))}
+                                             "narrow views", "grey or white", "not one superquadric", "thin"))}
 
 
 def _posed_union(parts, rng, centre):
@@ -271,7 +290,8 @@ def confidence_case(group, seed):
     specks, a hole); one view's silhouette wrong (a quarter of it lost, or a
     neighbouring blob merged); two views 120 deg apart; three views within 25
     deg; grey or white objects on clutter (``segment auto`` may fail on them);
-    objects no single superquadric describes (an L, two parts, a T, a mug).
+    objects no single superquadric describes (an L, two parts, a T, a mug); thin objects (a plate, a
+    disc, a flat bar, 3-15 % as thick as they are long).
     """
     from stages.segment import cameras_of, segment_images
     from stages.sim.scene_suite import corrupt_silhouette
@@ -303,6 +323,16 @@ def confidence_case(group, seed):
         centre = np.array(doc["object"]["pose"]["position"] if "pose" in doc["object"] else
                           [doc["object"]["params"][k] for k in ("px", "py", "pz")])
         obj = _posed_union(_not_one_superquadric(kind, rng, doc["suite"]["size_m"]), rng, centre)
+        obj["color"] = doc["object"]["color"]
+        doc["object"] = obj
+        doc["suite"]["kind"] = kind
+        cap = realistic_capture(seed, doc=doc)
+    elif group == "thin":
+        doc = realistic_scene(seed)
+        kind = THIN[seed % len(THIN)]
+        obj = _thin_object(kind, rng, doc["suite"]["size_m"])
+        obj["pose"] = doc["object"].get("pose") or {"position": [doc["object"]["params"][k] for k in ("px", "py", "pz")],
+                                                   "euler_zyz_deg": random_rotation_deg(rng)}
         obj["color"] = doc["object"]["color"]
         doc["object"] = obj
         doc["suite"]["kind"] = kind
