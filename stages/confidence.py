@@ -49,7 +49,7 @@ under 1 for a plate or a disc a few millimetres thick, whose IoU a millimetre of
 position error halves. On the confidence suite's thin group (plates, discs, flat
 bars 3-15 % as thick as long; seeds 0-23 and 600-611, on which CENTRE_K was
 chosen) the mean confidence is 0.48 where 44 % reach IoU 0.9 (without the
-factor: 0.88). ``reconstruct`` warns below 0.5.
+factor: 0.86). ``reconstruct`` warns below 0.5.
 """
 
 from __future__ import annotations

@@ -162,7 +162,7 @@ def test_thin_objects_get_the_odds_not_a_verdict():
     the cameras' position error, which no view shows, so the confidence must be the odds (measured: mean
     0.53 where 9 of 12 reach IoU 0.9; at most 0.58 below 0.9; the bench pools 48 such scenes for the
     calibration: over seeds 0-23, 600-611 and 700-711, mean 0.46 where 44 % reach it). Before the position
-    factor: 0.9 and more."""
+    factor: mean 0.88 on these 12."""
     from stages.sim.realistic_suite import accuracy_row, confidence_case
 
     rows = []
