@@ -126,6 +126,18 @@ class RefineOptions:
                                   "direction).", min=0.0, max=1.0)
     pose_prior_px: float = option(0.3, "Refine: weight of that prior: a correction of one sigma costs as much as this "
                                   "many pixels of misfit at every boundary point of the view.", min=0.001, max=100.0)
+    polish_scale: float = option(2.0, "Refine: when the cameras had to be corrected and every view then agrees "
+                                 "with the result (no view's RMS over --polish-below-px), polish it with the "
+                                 "robust loss scale widened to this (px): the narrow scale that keeps a bad "
+                                 "silhouette out also lets cameras that still disagree inflate a box (0: off).",
+                                 prefixed=True, min=0.0, max=100.0)
+    polish_below_px: float = option(3.0, "Refine: ... the largest per-view RMS (px) for that polish.", min=0.0,
+                                    max=1000.0)
+    polish_turned: float = option(0.3, "Refine: ... and only when some camera was corrected by at least this "
+                                  "fraction of its prior (the views disagreed: consistent views need no polish).",
+                                  min=0.0, max=100.0)
+    polish_evals: int = option(5, "Refine: residual evaluations for that polish (it starts at the answer).",
+                               min=1, max=10_000)
 
 
 DEFAULT_POSE_SIGMA = (0.2, 0.002)   # a well-calibrated arm: 0.2 deg about the camera centre, 0.2 % of the distance
@@ -823,17 +835,18 @@ def _refine(x0, views, opt, camera_sigma, progress, plane, calibration):
     if posed and (not opt.pose_shifts or not np.all(shift_sigma > 0)):
         shift_sigma = None
 
-    def solve(model, R0, th, nfev):
+    def solve(model, R0, th, nfev, f_scale=None):
         model.reset()
         proj.set_corrections(np.zeros((len(views), 3)))
         extra = model.size - 11 if hasattr(model, "size") else 0
         b = (lo + list(-10 * model.sigmas) if extra else lo, hi + list(10 * model.sigmas) if extra else hi)
-        th = np.concatenate([np.clip(th[:11], np.array(lo) + 1e-12, np.array(hi) - 1e-12), np.zeros(extra)])
+        warm = th[11:] if len(th) == 11 + extra else np.zeros(extra)   # a polish keeps the corrections it has
+        th = np.concatenate([np.clip(th[:11], np.array(lo) + 1e-12, np.array(hi) - 1e-12), warm])
         # the prior and shallow rows (after the boundary residuals) are plain squares, never robustified
         rows_after = isinstance(model, OutlineResiduals) and (model.posed or model.shallow is not None)
         loss = robust_loss(opt.loss, model.n_data) if rows_after else opt.loss
         r = least_squares(lambda t: model(t, R0), th, jac=lambda t: model(t, R0, jac=True)[1], bounds=b,
-                          loss=loss, f_scale=opt.loss_scale, x_scale="jac", max_nfev=nfev,
+                          loss=loss, f_scale=f_scale or opt.loss_scale, x_scale="jac", max_nfev=nfev,
                           xtol=1e-10, ftol=1e-10, gtol=1e-10)
         count["nfev"] += r.nfev
         return r
@@ -907,6 +920,15 @@ def _refine(x0, views, opt, camera_sigma, progress, plane, calibration):
             if res.cost < best[0].cost:
                 best = (res, label, R0)
     res, label, R0 = best
+    polished = False
+    if opt.polish_scale > opt.loss_scale and opt.loss != "linear" and posed:
+        split0 = np.cumsum([len(v.points) for v in views])[:-1]
+        worst = max(float(np.sqrt(np.mean(rv ** 2))) for rv in np.split(res.fun[:n_pts], split0))
+        turned = float(np.max(np.linalg.norm(outline.corrections(res.x)[0], axis=1) / rot_sigma))
+        if worst <= opt.polish_below_px and turned >= opt.polish_turned:
+            res2 = solve(outline, R0, res.x, evals * opt.polish_evals, f_scale=opt.polish_scale)
+            if np.all(np.isfinite(res2.x)):
+                res, polished = res2, True
     corrections, shifts = outline.corrections(res.x) if posed else (np.zeros((len(views), 3)), None)
     shifts = np.zeros((len(views), 3)) if shifts is None else shifts * scale
     x = to_x(R0, res.x)
@@ -923,6 +945,7 @@ def _refine(x0, views, opt, camera_sigma, progress, plane, calibration):
         "per_view_rms_px": {v.name: float(np.sqrt(np.mean(rv ** 2))) for v, rv in zip(views, np.split(r, split))},
         "start": label,
         "starts_refined": tried,
+        "polished": polished,
         "start_costs": [p[0] for p in probes],
         "evaluations": int(count["nfev"]),
         "status": int(res.status),

@@ -263,3 +263,27 @@ def test_noisy_masks_do_not_make_the_refinement_retry():
         retried += len(info["starts_refined"]) > 1
         assert info["residual_px"]["rms_after"] < 1.5 and info["residual_px"]["systematic_after"] < 0.5
     assert retried == 0
+
+
+def test_a_box_seen_by_disagreeing_cameras_is_polished_back_to_its_size():
+    """Realistic box (tuning seed 8), cameras off by 0.2 deg / 0.2 %: with the 1 px robust scale alone it came
+    out 2 % too big (shape IoU 0.973); the polish at 2 px brings it to 0.980. A silhouette a quarter short
+    (one bad view) keeps the narrow scale: the polish would let it pull."""
+    from dataclasses import replace as dc_replace
+
+    from stages.reconstruct import ReconstructOptions, reconstruct_viewset
+    from stages.segment import cameras_of, segment_images
+    from stages.sim.realistic_suite import accuracy_row, confidence_case, realistic_capture
+
+    cap = realistic_capture(8)
+    masks, _ = segment_images(cap.images, "auto", cameras=cameras_of(cap.views))
+    on = reconstruct_viewset(cap.views, ReconstructOptions(), masks=masks)
+    o = ReconstructOptions()
+    off = reconstruct_viewset(cap.views, dc_replace(o, refine=dc_replace(o.refine, polish_scale=0.0)), masks=masks)
+    assert on.refine_info["polished"] and not off.refine_info["polished"]
+    shape_on = accuracy_row(on.params, cap.scene.solid, 500_000)["shape_iou"]
+    shape_off = accuracy_row(off.params, cap.scene.solid, 500_000)["shape_iou"]
+    assert shape_on >= 0.978 and shape_on - shape_off >= 0.005
+    cap, masks = confidence_case("one bad view", 0)       # a quarter of one silhouette lost
+    bad = reconstruct_viewset(cap.views, ReconstructOptions(), masks=masks)
+    assert not bad.refine_info["polished"]
