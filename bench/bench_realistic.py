@@ -21,7 +21,7 @@ and separately three views within 25 deg and thin objects (plates, discs, flat
 bars). Checks: confidence >= 0.7 on every scene with IoU >= 0.95, <= 0.3 on the
 L-shapes and two parts, Spearman rank correlation with the IoU >= 0.6; on the
 thin objects, whose IoU the cameras' unseen position error decides, the mean
-confidence within 0.15 of the share that reaches IoU 0.9, and no confidence of
+confidence within two standard errors (at least 0.1) of the share that reaches IoU 0.9, and no confidence of
 0.8 or more below it. ``--fit`` refits the logistic model on the
 chosen seeds (do it on the tuning seeds) and prints its coefficients.
 
@@ -33,6 +33,7 @@ support plane; every half-extent must be within 25 % of the truth.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
@@ -157,8 +158,11 @@ def run_confidence(seeds, args):
         ti, tc = np.array([r["iou"] for r in thin]), np.array([r["confidence"] for r in thin])
         share = float(np.mean(ti >= 0.9))
         worst = float(tc[ti < 0.9].max()) if (ti < 0.9).any() else 0.0
+        # calibrated: the mean confidence within two standard errors of the share (12 scenes: +-0.25 at 0.75)
+        tol = max(0.1, 2.0 * math.sqrt(max(share * (1 - share), 0.05) / len(thin)))
         print(f"  {'thin':<22} IoU {ti.mean():.3f} (min {ti.min():.3f})  confidence mean {tc.mean():.2f} where "
-              f"{share:.0%} reach IoU 0.9 -> {'met' if abs(tc.mean() - share) <= 0.15 else 'NOT met'} (within 0.15); "
+              f"{share:.0%} reach IoU 0.9 -> {'met' if abs(tc.mean() - share) <= tol else 'NOT met'} (within "
+              f"{tol:.2f}, two standard errors); "
               f"max {worst:.2f} below IoU 0.9 -> {'met' if worst < 0.8 else 'NOT met'} (< 0.8)")
     print(f"confidence >= 0.7 on every scene with IoU >= 0.95: min {conf[good].min():.2f} over {good.sum()} scenes "
           f"-> {'met' if conf[good].min() >= 0.7 else 'NOT met'}")

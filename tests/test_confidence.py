@@ -160,7 +160,7 @@ def test_the_position_factor_trusts_a_box_and_not_a_plate_a_few_millimetres_thic
 def test_thin_objects_get_the_odds_not_a_verdict():
     """Plates, discs and flat bars (held-out seeds 600-611 of the thin group): their IoU is decided by
     the cameras' position error, which no view shows, so the confidence must be the odds (measured: mean
-    0.53 where 9 of 12 reach IoU 0.9; at most 0.58 below 0.9; the bench pools 48 such scenes for the
+    0.53 where 9 of 12 reach IoU 0.9; at most 0.54 below 0.9; the bench pools 48 such scenes for the
     calibration: over seeds 0-23, 600-611 and 700-711, mean 0.46 where 44 % reach it). Before the position
     factor: mean 0.88 on these 12."""
     from stages.sim.realistic_suite import accuracy_row, confidence_case
@@ -174,4 +174,4 @@ def test_thin_objects_get_the_odds_not_a_verdict():
     iou, conf = np.array(rows).T
     assert np.mean(iou >= 0.9) >= 0.5  # the scenes are fair: most thin objects are recovered well
     assert 0.45 <= conf.mean() <= 0.62
-    assert conf[iou < 0.9].max() <= 0.65
+    assert conf[iou < 0.9].max() <= 0.6
