@@ -466,13 +466,11 @@ def test_report_draws_the_grasps_over_the_views_and_in_the_cloud_picture(tmp_pat
 
 # --- the benchmark's figures on seeds nobody tuned on ----------------------------------------------
 #
-# bench/bench_grasp.py (tuning seeds 0-2, and 100-102 run once afterwards, 48 holdable scenes per
-# condition in all) measured: ideal conditions top-1 100 %, robust top-1 100 %, precision@5 99-100 %;
-# realistic conditions top-1 and robust top-1 87.5 % (all failures are reconstructions of confidence 0
-# after `segment auto` lost the object in a view: the planner gave them no confident grasp), precision@5
-# 86-96 %, every confident top-1 grasp held (40/40), no confident grasp on an object none can hold
-# (0/36). One scene per kind here (8 holdable, 3 not): the bars allow no failure in ideal conditions and
-# one scene in realistic ones (7/8 = 87.5 %, what the bench measured).
+# bench/bench_grasp.py measured, with segment auto's cross-view check and the table as the support
+# plane: top-1, robust top-1 and precision@5 100 % in ideal conditions (seeds 0-2 and held-out 400-402),
+# realistic 100 % / 100 % / 99.1-100 %, every confident top-1 grasp held, no confident grasp on an object
+# none can hold (0/36). Seed 900 here (one scene per kind, 8 holdable and 3 not) measures 100 % in both
+# conditions; the bars allow no top-1 failure and at most two of the forty top-5 grasps.
 
 TEST_SEEDS = [900]      # never used by the bench or while tuning
 
@@ -523,7 +521,7 @@ def test_realistic_scenes_meet_the_grasp_bars(judged_scenes):
         for g, j in zip(r["plan"].grasps, r["judged"]):
             assert g["quality"] < 0.5 or j["ok"], (r["name"], g["rank"])
     assert all(r["judged"][0]["ok"] and r["judged"][0]["robust"] for r in confident)
-    assert top1 >= 0.85 and robust >= 0.85 and precision >= 0.85
+    assert top1 >= 0.95 and robust >= 0.95 and precision >= 0.95
 
 
 @pytest.mark.slow
