@@ -171,22 +171,29 @@ def test_controller_stop_during_the_move(sim):
         assert robot.stop() == ""
 
 
+def _move_in_thread(robot, ctrl, view):
+    """Start ``robot.move_to(TARGET, view)`` in a thread; return (thread, outcome dict with "r" or "e")
+    once the program has started moving."""
+    done = {}
+
+    def run():
+        try:
+            done["r"] = robot.move_to(TARGET, view)
+        except RobotError as exc:
+            done["e"] = exc
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    wait_until(lambda: ctrl.vars["SHAPESIL_STATE"] == 1, 10, "the move to start")
+    return t, done
+
+
 def test_a_stopped_program_started_again_finishes_the_move(sim):
     """The start key continues a stopped PTP; the request is acknowledged then (KRL semantics)."""
     ctrl = sim.ctrl
     ctrl.time_scale = 0.3
     with KukaRobot(sim.config(move_timeout_s=20)) as robot:
-        done = {}
-
-        def run():
-            try:
-                done["r"] = robot.move_to(TARGET, "v")
-            except RobotError as exc:
-                done["e"] = exc
-
-        t = threading.Thread(target=run, daemon=True)
-        t.start()
-        wait_until(lambda: ctrl.vars["SHAPESIL_STATE"] == 1, 10, "the move to start")
+        t, done = _move_in_thread(robot, ctrl, "v")
         ctrl.stop_program()
         t.join(10)
         assert isinstance(done.get("e"), ControllerError)      # the client saw the program stop
@@ -199,17 +206,7 @@ def test_a_restart_during_the_move_is_reported(sim):
     ctrl = sim.ctrl
     ctrl.time_scale = 0.3
     with KukaRobot(sim.config(move_timeout_s=20)) as robot:
-        err = {}
-
-        def run():
-            try:
-                robot.move_to(TARGET, "view_01")
-            except RobotError as exc:
-                err["e"] = exc
-
-        t = threading.Thread(target=run, daemon=True)
-        t.start()
-        wait_until(lambda: ctrl.vars["SHAPESIL_STATE"] == 1, 10, "the move to start")
+        t, err = _move_in_thread(robot, ctrl, "view_01")
         ctrl.restart_program()                         # reset + start: ACK = REQ, STATE = 0
         t.join(10)
     assert isinstance(err.get("e"), MoveNotReached)
@@ -220,17 +217,7 @@ def test_another_client_writing_req_is_detected(sim):
     ctrl = sim.ctrl
     ctrl.time_scale = 0.3
     with KukaRobot(sim.config(move_timeout_s=20)) as robot:
-        err = {}
-
-        def run():
-            try:
-                robot.move_to(TARGET, "view_00")
-            except RobotError as exc:
-                err["e"] = exc
-
-        t = threading.Thread(target=run, daemon=True)
-        t.start()
-        wait_until(lambda: ctrl.vars["SHAPESIL_STATE"] == 1, 10, "the move to start")
+        t, err = _move_in_thread(robot, ctrl, "view_00")
         ctrl.write("SHAPESIL_REQ", 77)                 # someone else
         t.join(10)
     assert isinstance(err.get("e"), ControllerError)
