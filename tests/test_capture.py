@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 from polling import wait_until
+from processes import with_ctrl_c
 
 from shapesil_cli.main import cli
 from stages.formats.viewset import read_views
@@ -343,7 +344,8 @@ def _interrupt_during_view_01(r, move_timeout="30"):
     args = r.args()
     args[args.index("--move-timeout") + 1] = move_timeout
     proc = subprocess.Popen([sys.executable, "-c", "from shapesil_cli.main import cli; cli()", *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=PROJECT, env=env)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=PROJECT, env=env,
+                            preexec_fn=with_ctrl_c)
     try:
         wait_until(lambda: (r.ctrl.vars["SHAPESIL_SEQ"] == 1 and r.ctrl.vars["SHAPESIL_STATE"] == 1)
                    or proc.poll() is not None, 60, "the move to view_01 to start")

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from polling import wait_until
+from processes import with_ctrl_c
 
 from stages.geometry.poses import apply, e6pos_to_matrix, invert, parse_e6pos
 from stages.sim.krl_controller import DAT_PATH, SRC_PATH, parse_dat, program_name
@@ -295,7 +296,8 @@ def test_sim_hardware_command_serves_until_ctrl_c(tmp_path):
     env = {**os.environ, "PYTHONWARNINGS": "ignore::DeprecationWarning"}
     proc = subprocess.Popen([sys.executable, "-c", "from shapesil_cli.main import cli; cli()", "sim-hardware", str(scene), "-o",
                              str(tmp_path / "cal"), "--robot-port", "0", "--camera-port", "0"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=PROJECT, env=env)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=PROJECT, env=env,
+                            preexec_fn=with_ctrl_c)
     try:
         lines = []
         deadline = time.monotonic() + 30
@@ -448,7 +450,8 @@ def _start_sim_hardware(tmp_path, *extra):
     env = {**os.environ, "PYTHONWARNINGS": "ignore::DeprecationWarning"}
     proc = subprocess.Popen([sys.executable, "-c", "from shapesil_cli.main import cli; cli()", "sim-hardware",
                              str(SAMPLE_SCENE), "-o", "sim-cal/", "--robot-port", "0", "--camera-port", "0", *extra],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path, env=env)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path, env=env,
+                            preexec_fn=with_ctrl_c)
     lines = []
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and not any("rehearse" in ln for ln in lines):
