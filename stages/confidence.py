@@ -59,7 +59,7 @@ import math
 import numpy as np
 
 from stages.geometry.rasterize import fill_polygons
-from stages.refine import outline_polygon
+from stages.refine import DEFAULT_POSE_SIGMA, outline_polygon
 
 WARN_BELOW = 0.5
 IOU_SHIFT_MARGIN = 0.105   # a shift of 0.105 half-sizes along one axis leaves IoU 0.9
@@ -145,8 +145,6 @@ def position_spread(x, poses, refine_info=None):
     (measured on the realistic suite: 0.35-0.45 of it per axis, from the centre
     error alone; 0.5 covers the thickness error that comes with it).
     """
-    from stages.refine import DEFAULT_POSE_SIGMA
-
     a = np.maximum(np.asarray(x[0:3], float), 1e-12)
     centre = np.asarray(x[8:11], float)
     dists = [float(np.linalg.norm(np.asarray(T)[:3, 3] - centre)) for T in poses]

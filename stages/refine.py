@@ -921,9 +921,9 @@ def _refine(x0, views, opt, camera_sigma, progress, plane, calibration):
                 best = (res, label, R0)
     res, label, R0 = best
     polished = False
+    split = np.cumsum([len(v.points) for v in views])[:-1]
     if opt.polish_scale > opt.loss_scale and opt.loss != "linear" and posed:
-        split0 = np.cumsum([len(v.points) for v in views])[:-1]
-        worst = max(float(np.sqrt(np.mean(rv ** 2))) for rv in np.split(res.fun[:n_pts], split0))
+        worst = max(float(np.sqrt(np.mean(rv ** 2))) for rv in np.split(res.fun[:n_pts], split))
         turned = float(np.max(np.linalg.norm(outline.corrections(res.x)[0], axis=1) / rot_sigma))
         if worst <= opt.polish_below_px and turned >= opt.polish_turned:
             res2 = solve(outline, R0, res.x, evals * opt.polish_evals, f_scale=opt.polish_scale)
@@ -935,7 +935,6 @@ def _refine(x0, views, opt, camera_sigma, progress, plane, calibration):
     if plane is not None:
         x = rest_on_plane(x, plane)  # exactly: the constraint held it there to a small fraction of a pixel
     r = res.fun[:n_pts]
-    split = np.cumsum([len(v.points) for v in views])[:-1]
     info = {
         "method": "signed distances of silhouette boundaries to the projected outline, robust least squares (soft-L1)"
                   + (", each camera's pose corrected jointly (Gaussian prior)" if posed else ""),
