@@ -61,6 +61,8 @@ from stages.grasp import (  # noqa: E402
 from stages.sim.grasp_judge import judge_record, true_object  # noqa: E402
 from stages.sim.grasp_scenes import HOLDABLE, TABLE, UNHOLDABLE, reconstruct_scene, suite  # noqa: E402
 
+from seed_lists import parse_seeds  # noqa: E402  (bench/, beside this script)
+
 TOP_K = 5
 
 
@@ -233,14 +235,6 @@ def reliability(rows, bins=(0.0, 0.5, 0.8, 0.95, 1.0001)):
 
 def pct(v):
     return "   -  " if v is None else f"{100 * v:6.1f}%"
-
-
-def parse_seeds(text):
-    out = []
-    for part in text.split(","):
-        lo, _, hi = part.partition("-")
-        out += list(range(int(lo), int(hi or lo) + 1))
-    return out
 
 
 def main(argv=None):

@@ -47,6 +47,8 @@ from stages.reconstruct import ReconstructOptions, reconstruct_viewset  # noqa: 
 from stages.segment import SegmentOptions, cameras_of, segment_images  # noqa: E402
 from stages.sim import realistic_suite as rs  # noqa: E402
 
+from seed_lists import parse_seeds  # noqa: E402  (bench/, beside this script)
+
 TARGETS = {"iou_mean": 0.965, "iou_min": 0.94, "shape_mean": 0.985, "shape_min": 0.97, "centre_max": 0.03}
 SEEDS = {
     "accuracy": {"tuning": rs.TUNING_SEEDS, "held-out": rs.HELD_OUT_SEEDS},
@@ -273,8 +275,7 @@ def main():
         seeds = list(SEEDS[args.suite][args.seeds])
     else:
         try:
-            seeds = [s for part in args.seeds.split(",")
-                     for lo, _, hi in [part.partition("-")] for s in range(int(lo), int(hi or lo) + 1)]
+            seeds = parse_seeds(args.seeds)
         except ValueError:
             ap.error(f"--seeds: expected held-out, tuning or a list such as 700-723, not {args.seeds!r}")
     seeds = seeds[: args.limit]
