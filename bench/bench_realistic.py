@@ -10,9 +10,10 @@ of its distance, three views, default options. Per scene: volumetric IoU, shape
 IoU (the recovered centre moved onto the true one: shape and size alone), centre
 error as a fraction of the truth's largest half-extent, the confidence, the
 refinement's time; and the same images with the exact poses, so the cost of the
-pose error alone shows. Targets (issue 11, held-out seeds): IoU mean >= 0.965,
-every scene >= 0.94; shape IoU mean >= 0.985, every scene >= 0.97; centre error
-<= 3 % of the largest half-extent.
+pose error shows, and the renderer's exact silhouettes with the wrong poses, so
+what the pose error leaves with perfect silhouettes shows too. Targets (issue
+11, held-out seeds): IoU mean >= 0.965, every scene >= 0.94; shape IoU mean >=
+0.985, every scene >= 0.97; centre error <= 3 % of the largest half-extent.
 
 ``--suite confidence``: the confidence suite (``confidence_case``: realistic
 scenes, poses off by 0.5 deg / 0.5 %, spoilt masks, one view's silhouette wrong,
@@ -73,17 +74,21 @@ def accuracy_seed(seed, exact_poses=True):
     row = rs.accuracy_row(r.params, cap.scene.solid)
     row.update({"seed": seed, "kind": cap.doc["suite"]["kind"], "colour": cap.doc["suite"]["colour"],
                 "confidence": r.quality["confidence"], "sil_iou_min": sil_iou, "t_render": t_render, "t_segment": t_seg,
-                "t_reconstruct": t_rec, "t_refine": r.timings.get("refine", 0.0), "start": r.refine_info["start"]})
+                "t_reconstruct": t_rec, "t_refine": r.timings.get("refine", 0.0),
+                "start": r.refine_info["start"] + (" [dogbox]" if r.refine_info.get("solver") == "dogbox" else "")})
     if exact_poses:
         r0 = reconstruct_viewset(cap.true_views, ReconstructOptions(), masks=masks)
         row["iou_exact_poses"] = rs.accuracy_row(r0.params, cap.scene.solid)["iou"]
+        # the renderer's own silhouettes with the same (wrong) poses: what the pose error alone leaves
+        r1 = reconstruct_viewset(cap.views, ReconstructOptions(), masks=cap.exact_masks)
+        row["iou_exact_masks"] = rs.accuracy_row(r1.params, cap.scene.solid)["iou"]
     return row
 
 
 def run_accuracy(seeds, args):
     print(f"realistic suite, {args.seeds} seeds ({len(seeds)} scenes): realistic renders, segment auto, "
           "poses off by 0.2 deg / 0.2 %, 3 views, default options")
-    print(f"{'seed':>5} {'kind':<13}{'colour':<8}{'IoU':>7}{'shape':>7}{'centre%':>8}{'conf':>6}{'exact':>7}"
+    print(f"{'seed':>5} {'kind':<13}{'colour':<8}{'IoU':>7}{'shape':>7}{'centre%':>8}{'conf':>6}{'exact':>7}{'ex.sil':>7}"
           f"{'sil min':>8}{'refine ms':>10}  start")
     rows = list(_each(accuracy_seed, [(s, not args.no_exact) for s in seeds], args.jobs, _print_accuracy))
     iou = np.array([r["iou"] for r in rows])
@@ -100,6 +105,11 @@ def run_accuracy(seeds, args):
     if not args.no_exact:
         ex = np.array([r["iou_exact_poses"] for r in rows])
         print(f"exact poses (same silhouettes): IoU mean {ex.mean():.4f}, min {ex.min():.4f}")
+        es = np.array([r["iou_exact_masks"] for r in rows])
+        low = iou < TARGETS["iou_min"]
+        print(f"exact silhouettes (same poses): IoU mean {es.mean():.4f}, min {es.min():.4f}; of the {int(low.sum())} "
+              f"scene(s) under {TARGETS['iou_min']}, {int((low & (es < TARGETS['iou_min'])).sum())} are under it with "
+              "the exact silhouettes too (the pose error alone)")
     print(f"confidence: min {min(r['confidence'] for r in rows):.2f}")
     print(f"refine:     median {1000 * np.median(t_ref):.0f} ms, p90 {1000 * np.percentile(t_ref, 90):.0f} ms")
     ok = (iou.mean() >= TARGETS["iou_mean"] and iou.min() >= TARGETS["iou_min"] and shape.mean() >= TARGETS["shape_mean"]
@@ -108,7 +118,7 @@ def run_accuracy(seeds, args):
 
 
 def _print_accuracy(r):
-    ex = f"{r['iou_exact_poses']:7.4f}" if "iou_exact_poses" in r else f"{'-':>7}"
+    ex = f"{r['iou_exact_poses']:7.4f}{r['iou_exact_masks']:7.4f}" if "iou_exact_poses" in r else f"{'-':>7}{'-':>7}"
     print(f"{r['seed']:5d} {r['kind']:<13}{r['colour']:<8}{r['iou']:7.4f}{r['shape_iou']:7.4f}"
           f"{100 * r['centre_error_relative']:8.2f}{r['confidence']:6.2f}{ex}{r['sil_iou_min']:8.4f}"
           f"{1000 * r['t_refine']:10.0f}  {r['start']}")

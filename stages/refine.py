@@ -46,6 +46,15 @@ cameras', while its shape and size are kept. (Pinning that common mode
 explicitly, the object where the given poses agree, measured worse: the
 silhouettes' perspective says a little about where the object is relative to
 each camera.) The corrections are reported per view.
+
+Two local solvers. The default (scipy's trust-region reflective, ``trf``) keeps
+its iterates inside the bounds and slows down near them; a box's exponents
+belong on their lower bound, so when the cameras had to be corrected its
+answer could stay rounded and a few per cent too big. Then the search is run
+again from the same probed starts with the bounded active-set solver
+(``dogbox``), which lands on a bound at once, and the lower robust cost wins
+(``--no-bounded-search``: off). Neither solver alone was better on every scene:
+dogbox can stop early on a flat stretch, trf creeps at the bounds.
 """
 
 from __future__ import annotations
@@ -136,6 +145,14 @@ class RefineOptions:
     polish_turned: float = option(0.3, "Refine: ... and only when some camera was corrected by at least this "
                                   "fraction of its prior (the views disagreed: consistent views need no polish).",
                                   min=0.0, max=100.0)
+    bounded_search: bool = option(True, "Refine: when some camera had to be corrected (by --bounded-search-turned "
+                                  "of its prior or more), search again from the same starts with a bounded active-set "
+                                  "solver (dogbox) and keep the lower cost: a box's exponents belong on their lower "
+                                  "bound, which the default interior solver only creeps towards, so under pose "
+                                  "error boxes stayed rounded and a few per cent too big.", flag="--bounded-search")
+    bounded_search_turned: float = option(0.2, "Refine: ... the fraction of its prior a camera must have been turned "
+                                          "by for that second search (views that agree need none: it costs a "
+                                          "second refinement).", min=0.0, max=100.0)
     polish_evals: int = option(5, "Refine: residual evaluations for that polish (it starts at the answer).",
                                min=1, max=10_000)
 
@@ -835,7 +852,7 @@ def _refine(x0, views, opt, camera_sigma, progress, plane, calibration):
     if posed and (not opt.pose_shifts or not np.all(shift_sigma > 0)):
         shift_sigma = None
 
-    def solve(model, R0, th, nfev, f_scale=None):
+    def solve(model, R0, th, nfev, f_scale=None, method="trf"):
         model.reset()
         proj.set_corrections(np.zeros((len(views), 3)))
         extra = model.size - 11 if hasattr(model, "size") else 0
@@ -845,9 +862,11 @@ def _refine(x0, views, opt, camera_sigma, progress, plane, calibration):
         # the prior and shallow rows (after the boundary residuals) are plain squares, never robustified
         rows_after = isinstance(model, OutlineResiduals) and (model.posed or model.shallow is not None)
         loss = robust_loss(opt.loss, model.n_data) if rows_after else opt.loss
+        # (dogbox: no xtol; its step right after a variable reaches a bound can be tiny, and xtol took that
+        # for convergence)
         r = least_squares(lambda t: model(t, R0), th, jac=lambda t: model(t, R0, jac=True)[1], bounds=b,
-                          loss=loss, f_scale=f_scale or opt.loss_scale, x_scale="jac", max_nfev=nfev,
-                          xtol=1e-10, ftol=1e-10, gtol=1e-10)
+                          loss=loss, f_scale=f_scale or opt.loss_scale, x_scale="jac", max_nfev=nfev, method=method,
+                          xtol=None if method == "dogbox" else 1e-10, ftol=1e-10, gtol=1e-10)
         count["nfev"] += r.nfev
         return r
 
@@ -903,29 +922,43 @@ def _refine(x0, views, opt, camera_sigma, progress, plane, calibration):
     evals = 2 if (shallow is not None or plane is not None) else 1
     th_start = np.concatenate([x0[0:3] / scale, np.clip(x0[3:5], opt.e_min + 1e-6, opt.e_max - 1e-6), np.zeros(6)])
     r_before = OutlineResiduals(proj, views, opt.directions)(th_start, sq.rotation(x0))
-    probes = probe_all(_start_candidates(x0, opt, plane, weak=weak if shallow is not None else None), plane is None)
-    _, label, R0, th = probes[0]
-    if progress:
-        progress(1, 1, label)
-    best = (solve(outline, R0, th, evals * opt.max_evals), label, R0)
-    tried = [label]
-    if needs_retry(best[0]):
-        more = probes[1:] + probe_all(_retry_candidates(to_x(R0, best[0].x), x0, opt, plane), False)
-        chosen = sorted(more, key=lambda p: p[0])[: opt.retries]
-        for i, (_, label, R0, th) in enumerate(chosen):
-            if progress:
-                progress(i + 1, len(chosen), f"retry: {label}")
-            res = solve(outline, R0, th, evals * opt.max_evals)
-            tried.append(label)
-            if res.cost < best[0].cost:
-                best = (res, label, R0)
-    res, label, R0 = best
-    polished = False
+    starts = _start_candidates(x0, opt, plane, weak=weak if shallow is not None else None)
+
+    def search(method, probes=None):
+        """Refine the best-probed start with ``method``, and more starts when it misses:
+        (result, label, R0, probes, labels refined)."""
+        probes = probes or probe_all(starts, plane is None)
+        _, label, R0, th = probes[0]
+        if progress:
+            progress(1, 1, label)
+        best = (solve(outline, R0, th, evals * opt.max_evals, method=method), label, R0)
+        tried = [label]
+        if needs_retry(best[0]):
+            more = probes[1:] + probe_all(_retry_candidates(to_x(R0, best[0].x), x0, opt, plane), False)
+            chosen = sorted(more, key=lambda p: p[0])[: opt.retries]
+            for i, (_, label, R0, th) in enumerate(chosen):
+                if progress:
+                    progress(i + 1, len(chosen), f"retry: {label}")
+                res = solve(outline, R0, th, evals * opt.max_evals, method=method)
+                tried.append(label)
+                if res.cost < best[0].cost:
+                    best = (res, label, R0)
+        return (*best, probes, tried)
+
+    res, label, R0, probes, tried = search("trf")
     split = np.cumsum([len(v.points) for v in views])[:-1]
+    solver, searched_twice = "trf", False
+    if posed and opt.bounded_search and _turned(outline, res.x, rot_sigma) >= opt.bounded_search_turned:
+        # the cameras had to be corrected: search again with the bounded (active-set) solver, keep the lower cost
+        searched_twice = True
+        alt = search("dogbox", probes)
+        if np.all(np.isfinite(alt[0].x)) and alt[0].cost < res.cost:
+            res, label, R0, probes, tried = alt
+            solver = "dogbox"
+    polished = False
     if opt.polish_scale > opt.loss_scale and opt.loss != "linear" and posed:
         worst = max(float(np.sqrt(np.mean(rv ** 2))) for rv in np.split(res.fun[:n_pts], split))
-        turned = float(np.max(np.linalg.norm(outline.corrections(res.x)[0], axis=1) / rot_sigma))
-        if worst <= opt.polish_below_px and turned >= opt.polish_turned:
+        if worst <= opt.polish_below_px and _turned(outline, res.x, rot_sigma) >= opt.polish_turned:
             res2 = solve(outline, R0, res.x, evals * opt.polish_evals, f_scale=opt.polish_scale)
             if np.all(np.isfinite(res2.x)):
                 res, polished = res2, True
@@ -945,6 +978,8 @@ def _refine(x0, views, opt, camera_sigma, progress, plane, calibration):
         "start": label,
         "starts_refined": tried,
         "polished": polished,
+        "searched_twice": searched_twice,
+        "solver": solver,
         "start_costs": [p[0] for p in probes],
         "evaluations": int(count["nfev"]),
         "status": int(res.status),
@@ -962,6 +997,11 @@ def _refine(x0, views, opt, camera_sigma, progress, plane, calibration):
         "options": asdict(opt),
     }
     return x, info
+
+
+def _turned(outline, theta, rot_sigma):
+    """The largest camera turn of ``theta``'s corrections as a fraction of its prior sigma."""
+    return float(np.max(np.linalg.norm(outline.corrections(theta)[0], axis=1) / rot_sigma))
 
 
 def systematic_rms(r, views, window=9, stat="rms"):

@@ -287,3 +287,29 @@ def test_a_box_seen_by_disagreeing_cameras_is_polished_back_to_its_size():
     cap, masks = confidence_case("one bad view", 0)       # a quarter of one silhouette lost
     bad = reconstruct_viewset(cap.views, ReconstructOptions(), masks=masks)
     assert not bad.refine_info["polished"]
+
+
+def test_a_box_under_pose_error_reaches_its_sharp_corners_by_the_bounded_search():
+    """Realistic box (seed 1228 of the diagnosis set), cameras off by 0.2 deg / 0.2 %: the default solver
+    stopped at rounded corners (exponents 0.06 / 0.08) and a box 4 % too big (shape IoU 0.958); the second
+    search with the bounded solver lands the exponents on their bound (shape IoU 0.992). With the exact poses
+    no camera needs turning and the second search is not run."""
+    from dataclasses import replace as dc_replace
+
+    from stages.reconstruct import ReconstructOptions, reconstruct_viewset
+    from stages.segment import cameras_of, segment_images
+    from stages.sim.realistic_suite import accuracy_row, realistic_capture
+
+    cap = realistic_capture(1228)
+    masks, _ = segment_images(cap.images, "auto", cameras=cameras_of(cap.views))
+    o = ReconstructOptions()
+    on = reconstruct_viewset(cap.views, o, masks=masks)
+    off = reconstruct_viewset(cap.views, dc_replace(o, refine=dc_replace(o.refine, bounded_search=False)), masks=masks)
+    assert on.refine_info["searched_twice"] and on.refine_info["solver"] == "dogbox"
+    assert not off.refine_info["searched_twice"] and off.refine_info["solver"] == "trf"
+    shape_on = accuracy_row(on.params, cap.scene.solid, 500_000)["shape_iou"]
+    shape_off = accuracy_row(off.params, cap.scene.solid, 500_000)["shape_iou"]
+    assert shape_on >= 0.99 and shape_off <= 0.965
+    assert max(on.params[3:5]) < 0.02
+    exact = reconstruct_viewset(cap.true_views, o, masks=cap.exact_masks)
+    assert not exact.refine_info["searched_twice"]
