@@ -108,7 +108,7 @@ def main():
 
 def noisy_masks(seeds):
     """Refinement time and accuracy on spoilt silhouettes (+-2 px noise, specks, a hole)."""
-    times, ious, starts = [], [], []
+    times, ious, starts, twice = [], [], [], 0
     for name, doc in scenes():
         sc = scene_from_dict(doc)
         exact = [render_silhouette(sc.solid, sc.camera, T) for _, T in sc.poses]
@@ -124,11 +124,12 @@ def noisy_masks(seeds):
             x, rinfo = refine(x0, sups, RefineOptions())
             times.append(time.perf_counter() - t0)
             starts.append(len(rinfo["starts_refined"]))
+            twice += bool(rinfo["searched_twice"])
             ious.append(evaluate_params(x, sc.solid, 300_000)["iou"])
     t = np.array(times)
     print(f"\nspoilt silhouettes (+-2 px noise, specks, a hole), {len(t)} runs: refine median {1e3 * np.median(t):.0f} ms "
           f"(<= 150), p90 {1e3 * np.percentile(t, 90):.0f} ms (<= 300), max {1e3 * t.max():.0f} ms; "
-          f"{np.mean(np.array(starts) > 1):.0%} retried; IoU median {np.median(ious):.3f}, min {min(ious):.3f}")
+          f"{np.mean(np.array(starts) > 1):.0%} retried, {twice} searched twice; IoU median {np.median(ious):.3f}, min {min(ious):.3f}")
 
 
 if __name__ == "__main__":
