@@ -160,8 +160,8 @@ def realistic_results():
 @pytest.mark.slow
 def test_realistic_conditions_meet_the_targets(realistic_results):
     """Realistic renders, segment auto, every pose off by 0.2 deg / 0.2 %: bench_realistic.py measured on
-    these six held-out scenes IoU mean 0.968 (min 0.955), shape IoU mean 0.991 (min 0.980), centre error
-    at most 2.45 % of the largest half-extent (all 24 held-out scenes: 0.969 / 0.953, 0.991 / 0.974, 2.67 %)."""
+    these six held-out scenes IoU mean 0.968 (min 0.954), shape IoU mean 0.991 (min 0.980), centre error
+    at most 2.43 % of the largest half-extent (all 24 held-out scenes: 0.969 / 0.953, 0.992 / 0.980, 2.69 %)."""
     rows = [row for row, _ in realistic_results.values()]
     for seed, (row, r) in realistic_results.items():
         print(f"\nrealistic {seed}: IoU {row['iou']:.4f}, shape {row['shape_iou']:.4f}, centre "
