@@ -60,9 +60,9 @@ SEEDS = {
 
 # --- accuracy --------------------------------------------------------------------------------
 
-def accuracy_seed(seed, exact_poses=True):
+def accuracy_seed(seed, exact_poses=True, views=3):
     t0 = time.perf_counter()
-    cap = rs.realistic_capture(seed)
+    cap = rs.realistic_capture(seed, views=views)
     t_render = time.perf_counter() - t0
     t0 = time.perf_counter()
     masks, _ = segment_images(cap.images, "auto", SegmentOptions().method_options(), cameras=cameras_of(cap.views))
@@ -87,10 +87,10 @@ def accuracy_seed(seed, exact_poses=True):
 
 def run_accuracy(seeds, args):
     print(f"realistic suite, {args.seeds} seeds ({len(seeds)} scenes): realistic renders, segment auto, "
-          "poses off by 0.2 deg / 0.2 %, 3 views, default options")
+          f"poses off by 0.2 deg / 0.2 %, {args.views} views, default options")
     print(f"{'seed':>5} {'kind':<13}{'colour':<8}{'IoU':>7}{'shape':>7}{'centre%':>8}{'conf':>6}{'exact':>7}{'ex.sil':>7}"
           f"{'sil min':>8}{'refine ms':>10}  start")
-    rows = list(_each(accuracy_seed, [(s, not args.no_exact) for s in seeds], args.jobs, _print_accuracy))
+    rows = list(_each(accuracy_seed, [(s, not args.no_exact, args.views) for s in seeds], args.jobs, _print_accuracy))
     iou = np.array([r["iou"] for r in rows])
     shape = np.array([r["shape_iou"] for r in rows])
     centre = np.array([r["centre_error_relative"] for r in rows])
@@ -278,6 +278,8 @@ def main():
     ap.add_argument("--limit", type=int, default=None, help="only the first N seeds of the set")
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--no-exact", action="store_true", help="accuracy: skip the exact-pose comparison run")
+    ap.add_argument("--views", type=int, default=3, help="accuracy: views per scene, spread evenly in azimuth "
+                    "(the targets are for three)")
     ap.add_argument("--fit", action="store_true", help="confidence: refit the model on these seeds")
     ap.add_argument("--dump", metavar="FILE", help="write every row (with the confidence's features) as JSON")
     args = ap.parse_args()
