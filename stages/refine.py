@@ -806,7 +806,9 @@ def refine(x0, views, options=None, camera_sigma=None, progress=None, plane=None
     Strategy: probe the first starts cheaply and refine the best, the cameras'
     orientations with it (unless ``options.poses`` is off); if the result still
     misses the silhouettes (RMS over ``retry_px``), refine the other probes and
-    the retry starts too and keep the lowest robust cost.
+    the retry starts too and keep the lowest robust cost. When some camera had to
+    be turned by ``bounded_search_turned`` of its prior, run that search again with
+    the bounded active-set solver and keep the lower cost (``info["solver"]``).
     """
     import warnings
 
