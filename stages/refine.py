@@ -145,6 +145,8 @@ class RefineOptions:
     polish_turned: float = option(0.3, "Refine: ... and only when some camera was corrected by at least this "
                                   "fraction of its prior (the views disagreed: consistent views need no polish).",
                                   min=0.0, max=100.0)
+    polish_evals: int = option(5, "Refine: residual evaluations for that polish (it starts at the answer).",
+                               min=1, max=10_000)
     bounded_search: bool = option(True, "Refine: when some camera had to be corrected (by --bounded-search-turned "
                                   "of its prior or more), search again from the same starts with a bounded active-set "
                                   "solver (dogbox) and keep the lower cost: a box's exponents belong on their lower "
@@ -153,8 +155,6 @@ class RefineOptions:
     bounded_search_turned: float = option(0.2, "Refine: ... the fraction of its prior a camera must have been turned "
                                           "by for that second search (views that agree need none: it costs a "
                                           "second refinement).", min=0.0, max=100.0)
-    polish_evals: int = option(5, "Refine: residual evaluations for that polish (it starts at the answer).",
-                               min=1, max=10_000)
 
 
 DEFAULT_POSE_SIGMA = (0.2, 0.002)   # a well-calibrated arm: 0.2 deg about the camera centre, 0.2 % of the distance
