@@ -16,8 +16,9 @@ from .options import message_printer, output_option, overwrite_option, shapesil_
 
 
 def print_result(doc):
-    """The parameters as one JSON object on stdout."""
-    click.echo(json.dumps({"units": doc["units"], "params": doc["params"], "volume": doc["volume"]}))
+    """The parameters as one JSON object on stdout: the units, each part's params, the union's volume."""
+    click.echo(json.dumps({"units": doc["units"], "parts": [p["params"] for p in doc["parts"]],
+                           "volume": doc["volume"]}))
 
 
 def _viewpoints(ctx, param, values):

@@ -72,7 +72,7 @@ PARAM_NAMES = ("a1", "a2", "a3", "e1", "e2", "phi", "theta", "psi", "px", "py", 
 TIME_KEYS = ("load_or_segment", "carve", "fit", "refine", "quality", "evaluate", "total")
 EVAL_KEYS = ("iou", "volume_fraction", "centre_error", "centre_error_relative", "rotation_error_deg")
 FIT_KEYS = ("method", "cost", "cost_units", "iterations", "mean_view_iou", "worst_view_iou", "warnings")
-CSV_COLUMNS = (["name", "status", "skipped", "error"] + list(PARAM_NAMES) + ["volume"]
+CSV_COLUMNS = (["name", "status", "skipped", "error", "parts"] + list(PARAM_NAMES) + ["volume"]
                + [f"fit_{k}" for k in FIT_KEYS] + list(EVAL_KEYS) + [f"time_{k}" for k in TIME_KEYS]
                + ["output", "views", "truth", "log"])
 AGGREGATE_KEYS = (("iou", "evaluation"), ("volume_fraction", "evaluation"), ("centre_error", "evaluation"),
@@ -182,12 +182,15 @@ def inputs_hash(views_path, truth_path=None):
 
 def _rowify(name, status, out_rel, views_rel, truth_rel, doc=None, evaluation=None, times=None, error=None, log_rel=None):
     row = {"name": name, "status": status, "skipped": False, "error": error, "output": out_rel,
-           "views": views_rel, "truth": truth_rel, "log": log_rel, "params": None, "volume": None,
+           "views": views_rel, "truth": truth_rel, "log": log_rel, "parts": None, "params": None, "volume": None,
            "fit": None, "times": times or {}, "evaluation": None}
     if doc is not None:
         fit = doc.get("fit") or {}
         quality = doc.get("quality") or {}
-        row["params"] = {k: float(v) for k, v in doc["params"].items()}
+        parts = doc["parts"]
+        row["parts"] = len(parts)  # the params columns are the largest part's (all parts: the output file)
+        largest = max(parts, key=lambda p: p.get("volume", 0.0))
+        row["params"] = {k: float(v) for k, v in largest["params"].items()}
         row["volume"] = float(doc.get("volume", 0.0))
         row["fit"] = {"method": fit.get("method"), "cost": fit.get("cost"), "cost_units": fit.get("cost_units"),
                       "iterations": fit.get("iterations"), "mean_view_iou": quality.get("mean_view_iou"),
@@ -460,7 +463,7 @@ def _csv_line(row):
     ev = row.get("evaluation") or {}
     p = row.get("params") or {}
     t = row.get("times") or {}
-    values = ([row["name"], row["status"], bool(row.get("skipped")), row.get("error") or ""]
+    values = ([row["name"], row["status"], bool(row.get("skipped")), row.get("error") or "", row.get("parts")]
               + [p.get(k) for k in PARAM_NAMES] + [row.get("volume")] + [fit.get(k) for k in FIT_KEYS]
               + [ev.get(k) for k in EVAL_KEYS] + [t.get(k) for k in TIME_KEYS]
               + [row.get("output"), row.get("views"), row.get("truth"), row.get("log")])

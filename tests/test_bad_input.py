@@ -151,7 +151,7 @@ def test_fit_missing_cloud(tmp_path):
 
 def test_evaluate_bad_inputs(tmp_path, capture_dir):
     truth = capture_dir / "truth.json"
-    (tmp_path / "sq.json").write_text('{"format": "shapesil.superquadric/2", "params": {}}')
+    (tmp_path / "sq.json").write_text('{"format": "shapesil.superquadric/3", "parts": []}')
     r = run(["evaluate", tmp_path / "sq.json", "--truth", truth])
     assert r.exit_code == 1 and "newer than this shapesil reads" in r.output
     (tmp_path / "sq.json").write_text(json.dumps({"format": "shapesil.superquadric/1", "params": {"a1": 1}}))

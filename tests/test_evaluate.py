@@ -249,7 +249,7 @@ def test_realistic_box_comes_back_standing_on_the_face_it_lies_on(realistic, pos
     theta = 90 deg). Now a3 is its height, theta 0, a1 and a2 its sides, and the
     truth column's sizes match."""
     doc, evaluation = realistic[1][pose]
-    x = sq.params_to_vector(doc["params"])
+    x = sq.params_to_vector(doc["parts"][0]["params"])
     p = evaluation["parameters"]
     print(pose, "a (mm):", np.round(1000 * x[0:3], 2), "e:", np.round(x[3:5], 4), "theta:", x[6],
           "rotation error %.3f deg" % p["rotation_error_deg"])

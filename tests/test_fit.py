@@ -110,7 +110,7 @@ def test_fit_cli_with_and_without_views(tmp_path):
     e_t = run_evaluate(tmp_path / "thesis.json", tmp_path / "cap" / "truth.json")
     e_r = run_evaluate(tmp_path / "refined.json", tmp_path / "cap" / "truth.json")
     assert e_r["iou"] > e_t["iou"] and e_r["iou"] > 0.95
-    assert thesis["params"] != refined["params"]
+    assert thesis["parts"] != refined["parts"]
 
 
 def test_large_clouds_are_subsampled_for_the_fit():

@@ -268,7 +268,7 @@ def test_auto_picks_the_cost_from_the_ply_header_and_records_it(tmp_path):
     assert ck == {"kind": "surface", "chosen": "auto: no carve record in the PLY header", "points": 8000,
                   "viewpoints_from": "PLY header", "support_plane": None}
     assert d["fit"]["method"] == "surface fit" and "surface" in d["fit"] and d["fit"]["warnings"] == []
-    x, _ = sq.params_to_vector(d["params"]), None
+    x, _ = sq.params_to_vector(d["parts"][0]["params"]), None
     assert iou(x, case.solid) > 0.95
     r = runner.invoke(cli, ["fit", str(hull), "-o", str(tmp_path / "h.json")])
     assert r.exit_code == 0, r.output
@@ -294,7 +294,7 @@ def test_viewpoint_and_support_plane_flags(tmp_path):
     ck = doc["fit"]["cloud_kind"]
     assert ck["viewpoints_from"] == "--viewpoint" and np.allclose(ck["viewpoints"], cloud.viewpoints, atol=1e-8)
     assert ck["support_plane"] == [0.0, 0.0, 1.0, 0.0]
-    V, _ = sq.mesh(sq.params_to_vector(doc["params"]), resolution=64)
+    V, _ = sq.mesh(sq.params_to_vector(doc["parts"][0]["params"]), resolution=64)
     assert abs(V[:, 2].min()) < 0.0005
 
 

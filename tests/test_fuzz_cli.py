@@ -163,7 +163,7 @@ def test_absurd_sizes_do_not_reach_a_urdf(tmp_path):
     x = BOX.copy()
     x[0] = 1e300
     p = tmp_path / "huge.json"
-    write_json(p, {**superquadric_document(BOX), "params": {**superquadric_document(x)["params"]}, "volume": 1.0})
+    write_json(p, {**superquadric_document(BOX), "parts": superquadric_document(x)["parts"], "volume": 1.0})
     failed(run("export", p, "-o", tmp_path / "o.urdf"), "no finite volume")
     assert not list(tmp_path.glob("o*"))
 

@@ -86,13 +86,14 @@ def test_reconstruct_cli_end_to_end(tmp_path):
     assert r.exit_code == 0, r.output
     printed = json.loads(r.stdout)
     doc = json.loads((tmp_path / "out" / "superquadric.json").read_text())
-    assert printed["params"] == doc["params"]
-    assert doc["format"] == "shapesil.superquadric/1" and doc["units"] == "m"
+    assert printed["parts"] == [p["params"] for p in doc["parts"]] and len(doc["parts"]) == 1
+    assert doc["format"] == "shapesil.superquadric/2" and doc["units"] == "m"
     fit = doc["fit"]
     for key in ("cost", "iterations", "time_s", "options", "thesis", "refine", "carve", "views"):
         assert key in fit
     assert fit["views"] == "../cap/views.json"
-    assert np.allclose(np.array(doc["world_from_sq"])[:3, 3], [doc["params"][k] for k in ("px", "py", "pz")])
+    part = doc["parts"][0]
+    assert np.allclose(np.array(part["world_from_sq"])[:3, 3], [part["params"][k] for k in ("px", "py", "pz")])
     r = runner.invoke(cli, ["evaluate", str(tmp_path / "out" / "superquadric.json"), "--truth", str(tmp_path / "cap" / "truth.json")])
     assert r.exit_code == 0, r.output
     ev = json.loads(r.stdout)
@@ -155,7 +156,7 @@ def test_reconstruct_takes_the_support_plane_from_views_json_or_the_flag(tmp_pat
     assert r.exit_code == 0, r.output
     doc = json.loads((tmp_path / "out" / "superquadric.json").read_text())
     assert doc["fit"]["support_plane"] == [0, 0, 1, 0] and doc["fit"]["carve"]["support_plane"] == [0, 0, 1, 0]
-    p = doc["params"]
+    p = doc["parts"][0]["params"]
     assert p["theta"] == pytest.approx(0, abs=1e-6) and p["pz"] - p["a3"] == pytest.approx(0, abs=2e-5)  # rests on it
     views = json.loads((tmp_path / "cap" / "views.json").read_text())
     views["support_plane"] = [0, 0, 1, -0.5]        # a plane above the object: an error naming it
@@ -234,7 +235,7 @@ def test_fit_and_batch_take_the_support_plane(tmp_path):
     from stages.refine import plane_gap
 
     assert doc["fit"]["support_plane"] == [0, 0, 1, 0]
-    x = sq.params_to_vector(doc["params"])
+    x = sq.params_to_vector(doc["parts"][0]["params"])
     gap, _ = plane_gap(np.concatenate([x[:5], np.zeros(3), x[8:11]]), sq.rotation(x), (np.zeros((3, 3)),) * 3,
                        np.array([0, 0, 1.0, 0]))
     assert abs(gap) < 1e-6                                               # the thesis fit rests on the table too
@@ -243,4 +244,4 @@ def test_fit_and_batch_take_the_support_plane(tmp_path):
     assert r.exit_code == 0, r.output
     out = json.loads((tmp_path / "results" / "cap" / "superquadric.json").read_text())
     assert out["fit"]["support_plane"] == [0, 0, 1, 0]
-    assert out["params"]["pz"] - out["params"]["a3"] == pytest.approx(0.0, abs=2e-5)
+    assert out["parts"][0]["params"]["pz"] - out["parts"][0]["params"]["a3"] == pytest.approx(0.0, abs=2e-5)

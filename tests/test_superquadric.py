@@ -1,3 +1,4 @@
+import json
 import math
 
 import numpy as np
@@ -74,7 +75,7 @@ def test_document_round_trip(tmp_path):
     back, doc = read_superquadric(tmp_path / "s.json")
     assert np.allclose(back, x)
     assert doc["units"] == "mm"
-    assert np.allclose(doc["world_from_sq"], sq.world_from_sq(x))
+    assert np.allclose(doc["parts"][0]["world_from_sq"], sq.world_from_sq(x))
 
 
 def _reparameterise(x, rng):
@@ -220,3 +221,47 @@ def test_canonical_reshapes_alike_exponents_little():
             lo, hi = np.where(inside, mid, lo), np.where(inside, hi, mid)
         worst = max(worst, float(np.abs(lo - d).max() / a.max()))
     assert worst <= 0.023
+
+
+def test_parts_round_trip_and_union_volume(tmp_path):
+    """Version 2: a list of parts, each with its params, world_from_sq and volume; the
+    top-level volume is the union's (disjoint parts add up, a part inside another adds nothing)."""
+    from stages.formats.fileformats import write_json
+    from stages.formats.superquadric_file import read_superquadric_parts
+
+    a = np.array([0.05, 0.03, 0.02, 1, 1, 0.3, 0.2, 0.1, 0, 0, 0.0])
+    far = a.copy(); far[8] = 1.0                         # disjoint
+    inner = a.copy(); inner[0:3] *= 0.5                  # inside a
+    write_json(tmp_path / "u.json", superquadric_document(np.stack([a, far, inner]), "m", labels=["body", "b", "c"]))
+    X, doc = read_superquadric_parts(tmp_path / "u.json")
+    assert X.shape == (3, 11) and np.allclose(X, [a, far, inner])
+    assert doc["format"] == "shapesil.superquadric/2" and doc["parts"][0]["label"] == "body"
+    assert [p["volume"] for p in doc["parts"]] == pytest.approx([sq.volume_of(a), sq.volume_of(far), sq.volume_of(inner)])
+    assert doc["volume"] == pytest.approx(2 * sq.volume_of(a), rel=0.01)
+    # two overlapping spheres of radius r at distance d: the lens formula
+    r, d = 0.04, 0.05
+    s1 = np.array([r, r, r, 1, 1, 0, 0, 0, 0, 0, 0.0]); s2 = s1.copy(); s2[8] = d
+    lens = np.pi * (4 * r + d) * (2 * r - d) ** 2 / 12
+    assert sq.union_volume(np.stack([s1, s2])) == pytest.approx(2 * sq.volume_of(s1) - lens, rel=0.01)
+    with pytest.raises(ShapesilError, match="describes 3 superquadric parts"):
+        read_superquadric(tmp_path / "u.json")
+
+
+def test_version_1_files_still_read(tmp_path):
+    """A shapesil.superquadric/1 file (one top-level params) migrates to a list of one part;
+    its errors are told in its own layout."""
+    from stages.formats.superquadric_file import read_superquadric_parts
+
+    x = params((0.5, 0.7))
+    v1 = {"format": "shapesil.superquadric/1", "units": "mm", "params": sq.vector_to_params(x),
+          "world_from_sq": sq.world_from_sq(x).tolist(), "volume": sq.volume_of(x), "fit": {"cost": 2.0}}
+    (tmp_path / "v1.json").write_text(json.dumps(v1))
+    X, doc = read_superquadric_parts(tmp_path / "v1.json")
+    assert np.allclose(X, [x]) and doc["format"] == "shapesil.superquadric/2" and doc["units"] == "mm"
+    assert doc["parts"][0]["volume"] == pytest.approx(sq.volume_of(x)) and doc["fit"] == {"cost": 2.0}
+    assert "params" not in doc
+    one, _ = read_superquadric(tmp_path / "v1.json")
+    assert np.allclose(one, x)
+    (tmp_path / "bad.json").write_text(json.dumps({"format": "shapesil.superquadric/1", "params": {"a1": 1}}))
+    with pytest.raises(ShapesilError, match=r"bad.json: invalid superquadric file at params: 'a2' is a required"):
+        read_superquadric_parts(tmp_path / "bad.json")

@@ -26,7 +26,7 @@ from stages.errors import ShapesilError
 # kind -> newest version this code writes and reads
 FORMAT_VERSIONS = {
     "views": 1,
-    "superquadric": 1,
+    "superquadric": 2,   # 2: a list of parts (1: one superquadric; migrated on read)
     "truth": 1,
     "scene": 1,
     "camera": 1,
@@ -466,9 +466,9 @@ def _validator(kind):
     return jsonschema.Draft202012Validator(schemas[kind], registry=registry)
 
 
-def validate(doc, kind, source):
-    """Validate a parsed document against the kind's JSON Schema."""
-    errors = sorted(_validator(kind).iter_errors(doc), key=lambda e: list(e.absolute_path))
+def validate(doc, kind, source, schema=None):
+    """Validate a parsed document against the kind's JSON Schema (or the named older ``schema``)."""
+    errors = sorted(_validator(schema or kind).iter_errors(doc), key=lambda e: list(e.absolute_path))
     if errors:
         err = errors[0]
         loc = "/".join(str(p) for p in err.absolute_path) or "(top level)"
@@ -499,9 +499,9 @@ def check_format(doc, kind, source):
 
 
 # Migrations from older versions: kind -> {old_version: function(doc) -> doc of old_version + 1}.
-# Every kind is still at version 1, so there is nothing to migrate yet; when a kind gets a
-# version 2, its reader keeps reading version 1 files through the function registered here
-# (the mechanism is tested with a made-up kind in tests/test_fileformats.py).
+# A kind's module registers its steps here (superquadric_file.py: superquadric 1 -> 2), so a
+# reader keeps reading every older file; the mechanism is also tested with a made-up kind in
+# tests/test_fileformats.py.
 MIGRATIONS: dict[str, dict] = {}
 
 
@@ -510,6 +510,8 @@ def read_json(path, kind):
     doc = load_json(path)
     version = check_format(doc, kind, path)
     while version < FORMAT_VERSIONS[kind]:
+        if f"{kind}_v{version}" in _schemas():  # an older file's errors are told in its own layout
+            validate(doc, kind, path, schema=f"{kind}_v{version}")
         step = MIGRATIONS.get(kind, {}).get(version)
         if step is None:
             raise ShapesilError(f"{path}: {kind} version {version} can no longer be read (no migration to "

@@ -98,6 +98,52 @@ def volume_of(x):
     return volume(*x[:5])
 
 
+# --- unions of parts: (K, 11) stacks ------------------------------------------------------
+
+def world_box(x):
+    """(2, 3): the world-axis box around one superquadric (its a-box turned into the world)."""
+    half = np.abs(rotation(x)) @ np.asarray(x[0:3], dtype=float)
+    return np.stack([x[8:11] - half, x[8:11] + half])
+
+
+def union_contains(X, points):
+    """(N,) bool: which world points lie inside any part of the (K, 11) stack ``X``."""
+    X = np.atleast_2d(X)
+    pts = np.asarray(points, dtype=float)
+    inside = np.zeros(len(pts), dtype=bool)
+    for x in X:
+        todo = ~inside
+        if todo.any():
+            inside[todo] = contains(x, pts[todo])
+    return inside
+
+
+def union_volume(X, samples_per_part=32768, seed=0):
+    """Volume of the union of the (K, 11) parts ``X``.
+
+    Exact for one part. For several, each part's box is sampled with a scrambled Sobol
+    sequence (seeded, so a file always gets the same figure) and a sample counts for part
+    k only when it lies in part k and in no earlier part: the sum of these shares is the
+    union's volume without double counting the overlaps (about 0.4 % standard error).
+    """
+    X = np.atleast_2d(np.asarray(X, dtype=float))
+    if len(X) == 1:
+        return volume_of(X[0])
+    from scipy.stats import qmc
+
+    total = 0.0
+    m = int(math.ceil(math.log2(max(samples_per_part, 2))))
+    for k, x in enumerate(X):
+        lo, hi = world_box(x)
+        u = qmc.Sobol(3, scramble=True, seed=seed + k).random_base2(m)
+        pts = lo + u * (hi - lo)
+        own = contains(x, pts)
+        if k:
+            own[own] = ~union_contains(X[:k], pts[own])
+        total += float(np.prod(hi - lo)) * own.mean()
+    return total
+
+
 def _spow(base, expo):
     """Signed power sign(b) |b|^expo (exact 0 at b = 0)."""
     return np.sign(base) * np.abs(base) ** expo
