@@ -9,6 +9,7 @@ import click
 
 from stages.fit import FitOptions
 from stages.fit_surface import SurfaceFitOptions
+from stages.parts import PartsOptions
 from stages.reconstruct import ReconstructOptions, run_fit
 from stages.refine import RefineOptions
 
@@ -35,7 +36,7 @@ def _viewpoints(ctx, param, values):
     return out or None
 
 
-@shapesil_command("fit", stages=(FitOptions, SurfaceFitOptions, RefineOptions))
+@shapesil_command("fit", stages=(FitOptions, SurfaceFitOptions, RefineOptions, PartsOptions))
 @click.argument("cloud", type=click.Path())
 @output_option("superquadric.json to write.")
 @click.option("--viewpoint", "viewpoints", multiple=True, metavar="X,Y,Z", callback=_viewpoints,
@@ -47,7 +48,8 @@ def _viewpoints(ctx, param, values):
 @click.option("--views", "views", type=click.Path(), default=None,
               help="views.json whose silhouettes refine the fit (past the thesis).")
 @overwrite_option
-def fit(cloud, output, viewpoints, support_plane, views, overwrite, fit_options, surface_options, refine_options):
+def fit(cloud, output, viewpoints, support_plane, views, overwrite, fit_options, surface_options, refine_options,
+        parts_options):
     """Fit a superquadric to CLOUD (PLY), with the cost its kind of cloud needs.
 
     A cloud carve wrote (its PLY header says so) gets the thesis's error-rejecting
@@ -65,7 +67,7 @@ def fit(cloud, output, viewpoints, support_plane, views, overwrite, fit_options,
       shapesil fit out/cloud.ply --views sample_data/box/views.json -o out/superquadric.json
       shapesil fit depth.ply --viewpoint 0.9,0.1,0.6 --support-plane 0,0,1,0 -o object.json
     """
-    opt = ReconstructOptions(fit=fit_options, refine=refine_options)
+    opt = ReconstructOptions(fit=fit_options, refine=refine_options, parts=parts_options)
     doc = run_fit(cloud, output, views, opt, overwrite, surface=surface_options, viewpoints=viewpoints,
                   support_plane=support_plane, progress=message_printer())
     print_result(doc)

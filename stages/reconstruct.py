@@ -36,6 +36,7 @@ from stages.formats.superquadric_file import superquadric_document
 from stages.formats.viewset import read_views, truth_of, write_views
 from stages.geometry import superquadric as sq
 from stages.geometry.plane import parse_plane, plane_to_list
+from stages.parts import PartsOptions, choose_parts
 from stages.refine import RefineOptions, log_refine, prepare_view, refine, rest_on_plane
 from stages.segment import SegmentOptions
 from stages.stage_options import option
@@ -55,6 +56,7 @@ class ReconstructOptions:
     carve: CarveOptions = field(default_factory=CarveOptions)
     fit: FitOptions = field(default_factory=FitOptions)
     refine: RefineOptions = field(default_factory=RefineOptions)
+    parts: PartsOptions = field(default_factory=PartsOptions)
     do_refine: bool = option(True, "Refine the thesis fit on the silhouettes (--no-refine: the thesis's method alone).",
                              flag="--refine")
     quality: bool = option(True, "Judge the result against every view's silhouette (the quality block).")
@@ -68,7 +70,7 @@ class ReconstructOptions:
 
 @dataclass
 class ReconstructResult:
-    params: np.ndarray          # (11,)
+    params: np.ndarray          # (11,) the largest part (the only one for a one-part result)
     points: np.ndarray          # (N, 3) carved cloud, world frame
     thesis_params: np.ndarray   # (11,) the thesis's fit before refinement
     fit_info: dict
@@ -78,6 +80,8 @@ class ReconstructResult:
     timings: dict
     warnings: list
     masks: list | None = None   # the silhouettes used (when segmented here)
+    parts: np.ndarray | None = None   # (K, 11) every part, largest first (K = 1: params[None])
+    parts_info: dict | None = None    # how the number of parts was chosen
 
 
 def _masks_for(viewset, options, progress=None):
@@ -122,14 +126,17 @@ def carve_tolerance(calibration, views):
     return float(np.hypot(rot, calibration.get("intrinsics_rms_px") or 0.0))
 
 
-def refine_on_views(x_thesis, masks, views, opt, plane=None, calibration=None, progress=None):
-    """Refine the thesis fit on the silhouettes (if enabled), canonicalise, judge.
+def refine_on_views(x_thesis, masks, views, opt, plane=None, calibration=None, progress=None, points=None):
+    """Refine the thesis fit on the silhouettes (if enabled), choose the parts (when the
+    carved ``points`` are given), canonicalise, judge.
 
-    Returns (params, refine_info or None, quality or None, warnings, timings)."""
+    Returns (parts (K, 11), refine_info or None, parts_info or None, quality or None,
+    warnings, timings)."""
     t = {}
-    x, refine_info = x_thesis, None
+    x, refine_info, parts_info = x_thesis, None, None
     if plane is not None:
         x = rest_on_plane(x, plane)
+    X = None
     if opt.do_refine:
         t0 = time.perf_counter()
         silhouettes = [prepare_view(m, v.camera, v.world_from_camera, v.name, opt.refine) for m, v in zip(masks, views)]
@@ -137,22 +144,43 @@ def refine_on_views(x_thesis, masks, views, opt, plane=None, calibration=None, p
                                 calibration=calibration)
         t["refine"] = time.perf_counter() - t0
         log_refine(refine_info, t["refine"])
-    x = sq.canonical(x)
-    if plane is not None:  # the canonical form rounds a tilt under 0.5 deg to upright: rest it again
-        x = rest_on_plane(x, plane)
+        if points is not None and opt.parts.count() != 1:
+            t0 = time.perf_counter()
+            decision = choose_parts(_canonical(x, plane), points, masks, views, silhouettes, opt.parts, opt.refine,
+                                    plane)
+            parts_info = decision.info
+            t["parts"] = time.perf_counter() - t0
+            if len(decision.parts) > 1:
+                X = decision.parts
+    elif opt.parts.count() not in (None, 1):
+        raise ShapesilError(f"--parts {opt.parts.parts}: several parts are fitted on the silhouettes; "
+                            "it needs the refinement (drop --no-refine)")
+    X = _canonical(x, plane)[None] if X is None else _largest_first([_canonical(xk, None) for xk in X])
     quality, warnings = None, []
     if opt.quality:
         t0 = time.perf_counter()
         poses = [v.world_from_camera for v in views]
-        if refine_info and refine_info.get("camera_corrections"):
+        if len(X) == 1 and refine_info and refine_info.get("camera_corrections"):
             poses = [np.asarray(refine_info["camera_corrections"][v.name]["world_from_camera"]) for v in views]
-        quality = quality_block(x, masks, views, poses=poses, refine_info=refine_info)
+        quality = quality_block(X[0] if len(X) == 1 else X, masks, views, poses=poses, refine_info=refine_info)
         warnings = quality_warnings(quality)
         t["quality"] = time.perf_counter() - t0
         log.info("quality: worst view %s at IoU %.3f, coverage %.2f, confidence %.2f (%.0f ms)",
                  quality["worst_view"], quality["worst_view_iou"], quality["view_coverage"], quality["confidence"],
                  1000 * t["quality"])
-    return x, refine_info, quality, warnings, t
+    return X, refine_info, parts_info, quality, warnings, t
+
+
+def _canonical(x, plane):
+    x = sq.canonical(x)
+    if plane is not None:  # the canonical form rounds a tilt under 0.5 deg to upright: rest it again
+        x = rest_on_plane(x, plane)
+    return x
+
+
+def _largest_first(X):
+    X = np.asarray(X, float)
+    return X[np.argsort([-sq.volume_of(x) for x in X], kind="stable")]
 
 
 def reconstruct_viewset(viewset, options=None, masks=None, progress=None):
@@ -184,16 +212,16 @@ def reconstruct_viewset(viewset, options=None, masks=None, progress=None):
     x_thesis, fit_info = fit_points(points, opt.fit)
     t["fit"] = time.perf_counter() - t2
     log_fit(fit_info, x_thesis, t["fit"])
-    x, refine_info, quality, more, t_ref = refine_on_views(x_thesis, masks, viewset.views, opt, plane, calibration,
-                                                            progress)
+    X, refine_info, parts_info, quality, more, t_ref = refine_on_views(x_thesis, masks, viewset.views, opt, plane,
+                                                                        calibration, progress, points=points)
     t.update(t_ref)
     t["total"] = time.perf_counter() - t0
     log.info("reconstruct: %.0f ms in all", 1000 * t["total"])
     x_thesis = sq.canonical(x_thesis)
     if plane is not None:
         x_thesis = rest_on_plane(x_thesis, plane)
-    return ReconstructResult(x, points, x_thesis, fit_info, carve_info, refine_info, quality, t,
-                             warnings + more, masks if segmented else None)
+    return ReconstructResult(X[0], points, x_thesis, fit_info, carve_info, refine_info, quality, t,
+                             warnings + more, masks if segmented else None, X, parts_info)
 
 
 def fit_block(result, options, views_ref=None):
@@ -209,6 +237,10 @@ def fit_block(result, options, views_ref=None):
         "support_plane": result.carve_info.get("support_plane"),
         "warnings": result.warnings,
     }
+    if result.parts_info:
+        block["parts"] = result.parts_info
+        if len(result.parts) > 1:
+            block["method"] += f" + {len(result.parts)} parts refined as a union"
     if result.refine_info:
         block["refine"] = result.refine_info
         block["cost"] = result.refine_info["residual_px"]["rms_after"]
@@ -244,7 +276,7 @@ def run_reconstruct(views_path, out_dir, options=None, overwrite=False, progress
         block = fit_block(result, opt, rel(views_file, out_dir))
         if truth is not None:
             block["truth"] = rel(truth, out_dir)
-        doc = superquadric_document(result.params, viewset.units, block, result.quality)
+        doc = superquadric_document(result.parts, viewset.units, block, result.quality)
         write_json(tmp / "superquadric.json", doc)
     for w in result.warnings:
         log.warning("warning: %s", w)
@@ -326,10 +358,14 @@ def run_fit(cloud_path, output, views_path=None, options=None, overwrite=False, 
     if plane is not None:
         x = rest_on_plane(x, plane)
     if viewset is not None:
-        x, refine_info, quality, more, t = refine_on_views(x_fit, masks, viewset.views, opt, plane,
-                                                            calibration_of(viewset))
+        X, refine_info, parts_info, quality, more, t = refine_on_views(x_fit, masks, viewset.views, opt, plane,
+                                                                        calibration_of(viewset), points=points)
+        x = X if len(X) > 1 else X[0]
         timings.update(t)
-        block.update({"method": f"{method} + silhouette refinement", "refine": refine_info,
+        if parts_info:
+            block["parts"] = parts_info
+        method += " + silhouette refinement" + (f" + {len(X)} parts refined as a union" if len(X) > 1 else "")
+        block.update({"method": method, "refine": refine_info,
                       "cost": refine_info["residual_px"]["rms_after"], "cost_units": REFINE_COST_UNITS,
                       "views": rel(viewset.path, Path(output).parent), "warnings": warnings + more})
     block["options"] = {"fit": asdict(opt.fit) if kind == "hull" else None, "surface": asdict(surf),

@@ -1,0 +1,497 @@
+"""Objects that one superquadric does not describe: a union of parts (past the thesis).
+
+A mug, a bottle, a hammer or a stool is a union of a few superquadric-like parts.
+The chain here starts from the one-part answer (carve, thesis fit, refinement) and
+decides whether more parts are needed, and which:
+
+1. **Gate.** The carved cloud lies on the visual hull, which is convex for a convex
+   object (an intersection of convex viewing cones). Points of the cloud lying
+   deeper than ``concavity`` (a fraction of the cloud's size) inside its convex
+   hull say the object is not convex; a box, a cylinder or an ellipsoid never
+   passes the gate, so ``--parts auto`` leaves them one part at no cost.
+2. **Visual hull and cuts** (in the spirit of EMS's hierarchical splitting and of
+   approximate convex decomposition). The silhouettes are intersected on a voxel
+   grid around the cloud. Disconnected pieces are parts; a piece whose voxels fill
+   less than ``split_convexity`` of their convex hull is cut by the plane (across
+   one of its principal axes) that leaves the least hull volume unfilled on its two
+   sides, the least convex piece first. Each number of pieces K is one candidate.
+3. **Parts from pieces, refined as a union.** Each piece starts as the
+   superquadric of its second moments; all parts are then refined jointly against
+   the silhouettes: the signed distance of a boundary point to the union's outline
+   is the smallest of its distances to the parts' outlines (each part's outline is
+   convex and analytic: ``refine.Projector``), under the same robust loss as the
+   one-part refinement, with analytic Jacobians.
+4. **Model selection.** A candidate with K parts replaces the one with fewer only
+   when the silhouettes agree with it clearly better: the mean over views of the
+   disagreement ``1 - IoU`` (the union's projection against the silhouette) must
+   fall by at least ``gain`` of its value *and* by at least ``gain_abs``, and the
+   Bayesian information criterion of the robust outline residuals (11 parameters
+   a part) must prefer it. Both margins matter: a pose error or a merged blob of
+   clutter leaves a few per cent of disagreement that an extra part could absorb,
+   and the relative margin alone would let it.
+
+Camera corrections are the one-part refinement's job; the union is refined on the
+given poses (its extra freedom would otherwise trade against the cameras').
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy import ndimage
+from scipy.optimize import least_squares
+from scipy.spatial import ConvexHull, QhullError
+
+from stages.errors import ShapesilError
+from stages.fit import local_rotation
+from stages.geometry import superquadric as sq
+from stages.geometry.rasterize import fill_polygons
+from stages.refine import Projector, directions, nearest_directions, outline_polygon, plane_gap, robust_loss
+from stages.stage_options import option
+
+log = logging.getLogger("shapesil")
+
+_E_MIN, _E_MAX = 0.01, 1.9
+
+
+@dataclass
+class PartsOptions:
+    SECTION = "parts"
+    parts: str = option("auto", "Parts: how many superquadrics describe the object: 'auto' (the silhouettes decide; "
+                        "a box, cylinder or ellipsoid stays one), or a number N to force N (1: one superquadric, "
+                        "the thesis's model).", flag="--parts", metavar="auto|N")
+    max_parts: int = option(6, "Parts: the most parts --parts auto may choose.", flag="--max-parts", min=1, max=12)
+    concavity: float = option(0.04, "Parts: the carved cloud is tried as several parts when its points lie deeper "
+                              "than this fraction of its size inside its convex hull.", min=0.0, max=1.0)
+    voxels: int = option(48, "Parts: voxels along the longest side of the visual hull that is cut into parts.",
+                         min=12, max=256)
+    split_convexity: float = option(0.95, "Parts: a piece of the hull filling at least this fraction of its convex "
+                                    "hull is not cut further.", min=0.0, max=1.0)
+    gain: float = option(0.3, "Parts: more parts are kept only when the silhouettes' disagreement (1 - IoU, mean "
+                         "over views) falls by this fraction of its value ...", min=0.0, max=1.0)
+    gain_abs: float = option(0.01, "Parts: ... and by at least this much.", min=0.0, max=1.0)
+    evaluations: int = option(60, "Parts: evaluations of the joint refinement of each candidate.", min=1,
+                              max=10_000)
+
+    def count(self):
+        """The forced number of parts, or None for auto."""
+        return parse_parts(self.parts, "--parts")
+
+    def check_given(self, given):
+        """(field, message) for each bad value (the command line's usage errors)."""
+        try:
+            n = self.count()
+        except ShapesilError as e:
+            yield "parts", str(e).split(": ", 1)[1]
+            return
+        if n is not None and n > 12:
+            yield "parts", f"at most 12 parts, got {n}"
+
+
+def parse_parts(value, what="--parts"):
+    """'auto' -> None; a whole number >= 1 -> int; anything else is a ShapesilError naming ``what``."""
+    text = str(value).strip().lower()
+    if text == "auto":
+        return None
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1 or str(n) != text.lstrip("+"):
+        raise ShapesilError(f"{what}: expected 'auto' or a whole number of parts (1, 2, ...), got {value!r}")
+    return n
+
+
+# --- 1. the gate --------------------------------------------------------------------------------
+
+def hull_concavity(points):
+    """How deep (a fraction of the cloud's RMS radius) the 95th-percentile point of the
+    (N, 3) cloud lies inside the cloud's convex hull: about 0 for a convex hull's cloud."""
+    P = np.asarray(points, float)
+    c = P.mean(axis=0)
+    scale = float(np.sqrt(((P - c) ** 2).sum(axis=1).mean()))
+    if len(P) < 5 or scale <= 0:
+        return 0.0
+    try:
+        hull = ConvexHull(P)
+    except QhullError:
+        return 0.0
+    depth = -(P @ hull.equations[:, :3].T + hull.equations[:, 3]).max(axis=1)
+    return float(np.percentile(depth, 95) / scale)
+
+
+# --- 2. the visual hull and its cuts ---------------------------------------------------------------
+
+@dataclass
+class VoxelHull:
+    occupied: np.ndarray    # (nx, ny, nz) bool
+    origin: np.ndarray      # (3,) world position of voxel (0, 0, 0)'s centre
+    size: float             # voxel edge (world units)
+
+    def centres(self, idx):
+        return self.origin + np.asarray(idx, float) * self.size
+
+
+def visual_hull(masks, views, points, voxels=48, plane=None, pad=0.08):
+    """The silhouettes' intersection on a grid around the carved cloud ``points`` (N, 3).
+
+    A voxel is occupied when its centre projects inside every silhouette (or outside
+    a view's frame: that view cannot cut it) and lies on the object's side of the plane."""
+    P = np.asarray(points, float)
+    lo, hi = P.min(axis=0), P.max(axis=0)
+    span = hi - lo
+    lo, hi = lo - pad * span.max(), hi + pad * span.max()
+    size = float((hi - lo).max() / voxels)
+    n = np.maximum(np.ceil((hi - lo) / size).astype(int), 1)
+    axes = [lo[i] + size * (np.arange(n[i]) + 0.5) for i in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    inside = np.ones(len(grid), bool)
+    for m, v in zip(masks, views):
+        T = np.linalg.inv(v.world_from_camera)
+        pc = grid @ T[:3, :3].T + T[:3, 3]
+        front = pc[:, 2] > 1e-9
+        uv = np.full((len(grid), 2), -1.0)
+        uv[front] = v.camera.project(pc[front])
+        H, W = m.shape
+        iu, iv = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
+        seen = front & (iu >= 0) & (iv >= 0) & (iu < W) & (iv < H)
+        ok = ~seen
+        ok[seen] = m[iv[seen], iu[seen]]
+        inside &= ok & front
+    if plane is not None:
+        pl = np.asarray(plane, float)
+        inside &= grid @ pl[:3] + pl[3] >= 0
+    return VoxelHull(inside.reshape(n), lo + 0.5 * size, size)
+
+
+def _filled_fraction(idx):
+    """|piece| / volume of the convex hull of its voxels (as unit cubes): 1 for a box-shaped piece."""
+    if len(idx) < 8:
+        return 1.0
+    pts = idx.astype(float)
+    if len(pts) > 3000:
+        pts = pts[np.random.default_rng(0).choice(len(pts), 3000, replace=False)]
+    try:
+        h = ConvexHull(pts)
+    except QhullError:
+        return 1.0
+    # the hull of the cubes, from the hull of their centres: volume + half the area (+ the corners' share)
+    cubes = h.volume + 0.5 * h.area + 1.0
+    return float(min(1.0, len(idx) / cubes))
+
+
+def _components(idx, shape, min_voxels):
+    grid = np.zeros(shape, bool)
+    grid[tuple(idx.T)] = True
+    lab, n = ndimage.label(grid, structure=np.ones((3, 3, 3)))
+    out = [np.argwhere(lab == k) for k in range(1, n + 1)]
+    return [c for c in out if len(c) >= min_voxels]
+
+
+def _best_cut(idx, shape, min_voxels):
+    """The plane cut of a piece (across a principal axis) that leaves the least of its
+    two sides' convex hulls unfilled; returns the pieces it makes, or None."""
+    c = idx.mean(axis=0)
+    _, vecs = np.linalg.eigh(np.cov((idx - c).T))
+    best = None
+    for axis in np.vstack([vecs.T, np.eye(3)]):  # its principal axes, and the grid's (an L's are diagonal)
+        s = (idx - c) @ axis
+        for q in np.linspace(0.12, 0.88, 9):
+            cut = np.quantile(s, q)
+            sides = [idx[s <= cut], idx[s > cut]]
+            if min(len(a) for a in sides) < min_voxels:
+                continue
+            pieces = [p for side in sides for p in _components(side, shape, min_voxels)]
+            missing = sum(len(p) * (1.0 / _filled_fraction(p) - 1.0) for p in pieces)
+            if best is None or missing < best[0]:
+                best = (missing, pieces)
+    return None if best is None else best[1]
+
+
+def hull_pieces(hull, max_parts, split_convexity):
+    """Candidate partitions of the hull's voxels: a list whose entry K-1 (when present)
+    is a list of K (M_k, 3) voxel index arrays."""
+    shape = hull.occupied.shape
+    total = int(hull.occupied.sum())
+    if total == 0:
+        return []
+    min_voxels = max(8, int(0.01 * total))
+    pieces = _components(np.argwhere(hull.occupied), shape, min_voxels)
+    pieces.sort(key=len, reverse=True)
+    out = {}
+    if len(pieces) <= max_parts:
+        out[len(pieces)] = list(pieces)
+    while len(pieces) < max_parts:
+        fill = [_filled_fraction(p) for p in pieces]
+        order = sorted(range(len(pieces)), key=lambda i: -len(pieces[i]) * (1 / fill[i] - 1))
+        cut = None
+        for i in order:
+            if fill[i] >= split_convexity:
+                continue
+            cut = _best_cut(pieces[i], shape, min_voxels)
+            if cut and len(cut) > 1:
+                pieces = pieces[:i] + pieces[i + 1:] + cut
+                break
+            cut = None
+        if cut is None:
+            break
+        pieces.sort(key=len, reverse=True)
+        if len(pieces) <= max_parts:
+            out.setdefault(len(pieces), list(pieces))
+    return [out.get(k) for k in range(1, max(out, default=0) + 1)]
+
+
+def moment_superquadric(points):
+    """The superquadric (11,) of a solid piece's second moments: its principal axes, the
+    half-extents of the box with those moments, exponents 0.5."""
+    P = np.asarray(points, float)
+    c = P.mean(axis=0)
+    vals, vecs = np.linalg.eigh(np.cov((P - c).T))
+    if np.linalg.det(vecs) < 0:
+        vecs[:, 0] = -vecs[:, 0]
+    a = np.sqrt(np.maximum(3.0 * vals, 1e-12))
+    return sq.from_pose(a, np.array([0.5, 0.5]), vecs, c)
+
+
+# --- 3. the union refined on the silhouettes ---------------------------------------------------------
+
+class UnionResiduals:
+    """Signed pixel distances of every view's silhouette boundary points to the outline
+    of the union of K parts (the smallest of the distances to the parts' outlines),
+    with their Jacobian, and a hinge keeping every part above the support plane.
+
+    theta is K blocks of 11: sizes and centre normalised by (centre, scale), exponents,
+    and a local rotation increment about each part's R0."""
+
+    def __init__(self, views, centre, scale, R0s, k=48, plane=None):
+        self.P = Projector(views, centre, scale)
+        self.k = k
+        self.R0s = R0s
+        self.K = len(R0s)
+        self.u_poly = directions(k)
+        self.u_all = np.tile(self.u_poly, (len(views), 1))
+        self.vi_poly = np.repeat(np.arange(len(views)), k)
+        self.points = [v.points for v in views]
+        self.vi_pts = np.concatenate([np.full(len(p), i) for i, p in enumerate(self.points)])
+        self.m = np.concatenate(self.points)
+        self.f_pts = self.P.focal[self.vi_pts]
+        self.n_data = len(self.m)
+        self.f_mean = float(self.P.focal.mean())
+        self.plane = None
+        if plane is not None:  # the plane in the normalised frame
+            pl = np.asarray(plane, float)
+            self.plane = np.array([*pl[:3], (pl[3] + pl[:3] @ centre) / scale])
+        self.cache = (None, None, None)
+
+    def __call__(self, theta, jac=False):
+        if self.cache[0] is not None and np.array_equal(self.cache[0], theta):
+            return (self.cache[1], self.cache[2]) if jac else self.cache[1]
+        th = theta.reshape(self.K, 11)
+        n = self.n_data
+        best = np.full(n, np.inf)
+        owner = np.zeros(n, int)
+        best_u = np.zeros((n, 2))
+        best_q = np.zeros((n, 2))
+        rots = []
+        for j in range(self.K):
+            R, dR = local_rotation(self.R0s[j], th[j, 5:8])
+            rots.append((R, dR))
+            _, touch, _ = self.P.support(self.vi_poly, self.u_all, th[j], R)
+            for i, pts in enumerate(self.points):
+                rows = self.vi_pts == i
+                poly = touch[i * self.k:(i + 1) * self.k]
+                u, q, _ = nearest_directions(pts, poly, self.u_poly)
+                d = np.einsum("ij,ij->i", u, pts - q)
+                sel = np.flatnonzero(rows)
+                better = d < best[sel]
+                idx = sel[better]
+                best[idx], owner[idx], best_u[idx], best_q[idx] = d[better], j, u[better], q[better]
+        r = np.empty(n)
+        J = np.zeros((n, 11 * self.K))
+        for j in range(self.K):
+            rows = np.flatnonzero(owner == j)
+            if not len(rows):
+                continue
+            R, dR = rots[j]
+            u = best_u[rows]
+            hp, _, Jj = self.P.support(self.vi_pts[rows], u, th[j], R, dR,
+                                       h_start=np.einsum("ij,ij->i", u, best_q[rows]))
+            r[rows] = self.f_pts[rows] * (np.einsum("ij,ij->i", u, self.m[rows]) - hp)
+            J[rows, 11 * j:11 * j + 11] = -self.f_pts[rows, None] * Jj
+        r = np.clip(np.nan_to_num(r, nan=1e6, posinf=1e6, neginf=-1e6), -1e6, 1e6)
+        if self.plane is not None:  # no part below the table: a hinge on each part's gap
+            extra_r, extra_J = [], []
+            w = self.f_mean * math.sqrt(n / self.K)
+            for j in range(self.K):
+                R, dR = rots[j]
+                g, dg = plane_gap(th[j], R, dR, self.plane)
+                row = np.zeros(11 * self.K)
+                if g < 0:
+                    row[11 * j:11 * j + 11] = w * dg
+                extra_r.append(w * min(g, 0.0))
+                extra_J.append(row)
+            r = np.concatenate([r, extra_r])
+            J = np.vstack([J, extra_J])
+        J = np.nan_to_num(J, nan=0.0, posinf=0.0, neginf=0.0)
+        self.cache = (theta.copy(), r, J)
+        return (r, J) if jac else r
+
+
+def refine_union(X0, silhouettes, options=None, refine_options=None, plane=None):
+    """Refine the (K, 11) parts ``X0`` jointly against ``silhouettes`` (refine.ViewSilhouette
+    list). Returns ((K, 11) parts, info)."""
+    opt = options or PartsOptions()
+    X0 = np.atleast_2d(np.asarray(X0, float))
+    K = len(X0)
+    lo_all = np.array([x[8:11] - np.abs(sq.rotation(x)) @ x[:3] for x in X0]).min(axis=0)
+    hi_all = np.array([x[8:11] + np.abs(sq.rotation(x)) @ x[:3] for x in X0]).max(axis=0)
+    centre = 0.5 * (lo_all + hi_all)
+    scale = float(0.5 * np.linalg.norm(hi_all - lo_all)) or 1.0
+    R0s = [sq.rotation(x) for x in X0]
+    th0 = np.concatenate([np.concatenate([x[0:3] / scale, np.clip(x[3:5], _E_MIN, _E_MAX), np.zeros(3),
+                                          (x[8:11] - centre) / scale]) for x in X0])
+    lo = np.tile(np.r_[[1e-3] * 3, [_E_MIN] * 2, [-np.inf] * 6], K)
+    hi = np.tile(np.r_[[np.inf] * 3, [_E_MAX] * 2, [np.inf] * 6], K)
+    th0 = np.clip(th0, lo + 1e-9, hi - 1e-9)
+    model = UnionResiduals(silhouettes, centre, scale, R0s, plane=plane)
+    loss = robust_loss(getattr(refine_options, "loss", "soft_l1"), model.n_data)
+    f_scale = float(getattr(refine_options, "loss_scale", 1.0))
+    r0 = model(th0)
+    sol = least_squares(lambda t: model(t), th0, jac=lambda t: model(t, jac=True)[1], bounds=(lo, hi),
+                        loss=loss, f_scale=f_scale, max_nfev=opt.evaluations, x_scale="jac")
+    th = sol.x.reshape(K, 11)
+    X = []
+    for j in range(K):
+        R, _ = local_rotation(R0s[j], th[j, 5:8])
+        X.append(sq.from_pose(th[j, 0:3] * scale, th[j, 3:5], R, th[j, 8:11] * scale + centre))
+    res = sol.fun[:model.n_data]
+    info = {"rms_before_px": float(np.sqrt(np.mean(r0[:model.n_data] ** 2))),
+            "rms_after_px": float(np.sqrt(np.mean(res ** 2))), "evaluations": int(sol.nfev),
+            "robust_cost": float(sol.cost), "boundary_points": int(model.n_data)}
+    return np.array(X), info
+
+
+# --- 4. model selection -----------------------------------------------------------------------------
+
+def union_view_iou(X, mask, camera, world_from_camera, k=256):
+    """IoU between the projection of the union of parts ``X`` (K, 11) and a silhouette mask."""
+    polys = [outline_polygon(x, camera, world_from_camera, k) for x in np.atleast_2d(X)]
+    proj = fill_polygons(polys, camera.width, camera.height)
+    inter = np.count_nonzero(proj & mask)
+    union = np.count_nonzero(proj | mask)
+    return inter / union if union else 0.0
+
+
+def disagreement(X, masks, views):
+    """Mean over views of 1 - IoU (the union's projection against the silhouette)."""
+    return float(np.mean([1.0 - union_view_iou(X, m, v.camera, v.world_from_camera) for m, v in zip(masks, views)]))
+
+
+def bic(residuals_px, n_params, scale_px=1.0):
+    """Bayesian information criterion of robust (soft-L1, ``scale_px``) outline residuals."""
+    z = (np.asarray(residuals_px, float) / scale_px) ** 2
+    n = max(len(z), 1)
+    cost = float(np.sum(2.0 * (np.sqrt(1.0 + z) - 1.0)))
+    return n * math.log(max(cost / n, 1e-12)) + n_params * math.log(n)
+
+
+def outline_residuals(X, silhouettes, plane=None):
+    """The boundary residuals (px) of parts X against the silhouettes, no refinement."""
+    X = np.atleast_2d(X)
+    centre = X[:, 8:11].mean(axis=0)
+    model = UnionResiduals(silhouettes, centre, 1.0, [sq.rotation(x) for x in X])
+    th = np.concatenate([np.concatenate([x[0:3], np.clip(x[3:5], _E_MIN, _E_MAX), np.zeros(3), x[8:11] - centre])
+                         for x in X])
+    return model(th)[:model.n_data]
+
+
+def prune_parts(X, masks, views, tolerance, small=0.1):
+    """Drop parts the silhouettes do not need: a part under ``small`` of the union's volume
+    (a ghost of the visual hull that the refinement shrank, or one hidden inside another)
+    whose removal changes the disagreement by less than ``tolerance``. Returns (parts, their
+    disagreement)."""
+    X = np.atleast_2d(X)
+    e = disagreement(X, masks, views)
+    vols = np.array([sq.volume_of(x) for x in X])
+    keep = list(range(len(X)))
+    for j in np.argsort(vols):
+        if len(keep) == 1 or vols[j] > small * vols.sum():
+            break
+        trial = [i for i in keep if i != j]
+        ej = disagreement(X[trial], masks, views)
+        if ej - e < tolerance:
+            keep, e = trial, ej
+    return X[keep], e
+
+
+@dataclass
+class PartsDecision:
+    parts: np.ndarray       # (K, 11) the chosen parts
+    info: dict              # what was tried and why this was chosen
+
+
+def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_options=None, plane=None):
+    """The parts that describe the object: from the one-part answer ``x1`` (11,), the carved
+    cloud (N, 3), the silhouettes (masks, views; and their refinement form)."""
+    opt = options or PartsOptions()
+    t0 = time.perf_counter()
+    forced = opt.count()
+    info = {"rule": (f"forced: --parts {forced}" if forced else
+                     f"auto: K parts replace fewer only when the silhouettes' disagreement (1 - IoU, mean over views) "
+                     f"falls by >= {opt.gain:.0%} of its value and by >= {opt.gain_abs:g}, and the BIC of the "
+                     f"robust outline residuals (11 parameters a part) prefers them"),
+            "options": asdict(opt)}
+    one = np.asarray(x1, float)[None]
+    if forced == 1:
+        info.update(chosen=1, reason="forced")
+        return PartsDecision(one, info)
+    info["concavity"] = conc = hull_concavity(points)
+    if forced is None and conc < opt.concavity:
+        info.update(chosen=1, reason=f"the carved hull is convex (concavity {conc:.3f} < {opt.concavity:g})",
+                    time_s=time.perf_counter() - t0)
+        return PartsDecision(one, info)
+    hull = visual_hull(masks, views, points, opt.voxels, plane)
+    max_k = forced or opt.max_parts
+    partitions = hull_pieces(hull, max_k, 0.0 if forced else opt.split_convexity)
+    e1 = disagreement(one, masks, views)
+    best = (one, e1, bic(outline_residuals(one, silhouettes), 11), 1)
+    tried = [{"parts": 1, "disagreement": e1, "bic": best[2]}]
+    misses = 0
+    for k, pieces in enumerate(partitions, start=1):
+        if k < 2 or not pieces or (forced and k != forced):
+            continue
+        if misses >= 2:  # two numbers of parts in a row that did not help: more will not either
+            break
+        X0 = np.array([moment_superquadric(hull.centres(p)) for p in pieces])
+        X, rinfo = refine_union(X0, silhouettes, opt, refine_options, plane)
+        if not forced:
+            X, ek = prune_parts(X, masks, views, 0.25 * opt.gain_abs)
+        else:
+            ek = disagreement(X, masks, views)
+        bk = bic(outline_residuals(X, silhouettes), 11 * len(X))
+        tried.append({"pieces": k, "parts": len(X), "disagreement": ek, "bic": bk, "refine": rinfo})
+        if len(X) <= best[3] and not forced:  # pruned back: fewer parts that agree as well are the better answer
+            if len(X) < best[3] and ek <= best[1] + 0.25 * opt.gain_abs:
+                best = (X, ek, bk, len(X))
+            misses += 1
+            continue
+        if forced:
+            best = (X, ek, bk, len(X))
+            continue
+        if ek <= best[1] * (1 - opt.gain) and best[1] - ek >= opt.gain_abs and bk < best[2]:
+            best, misses = (X, ek, bk, len(X)), 0
+        else:
+            misses += 1
+    if forced and best[3] != forced:
+        raise ShapesilError(f"--parts {forced}: the visual hull could be cut into at most "
+                            f"{max((t['parts'] for t in tried), default=1)} parts")
+    info.update(chosen=best[3], tried=tried, voxel_size=hull.size, time_s=time.perf_counter() - t0,
+                reason="forced" if forced else ("one superquadric explains the silhouettes as well" if best[3] == 1
+                                                else f"{best[3]} parts agree clearly better"))
+    log.info("parts: %d chosen (%s; tried %s), %.0f ms", best[3], info["reason"],
+             ", ".join(f"{t['parts']}: {t['disagreement']:.3f}" for t in tried), 1000 * info["time_s"])
+    return PartsDecision(best[0], info)
