@@ -11,7 +11,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 OUT    := out
 
-.PHONY: help install demo test test-fast bench sample-data config-schema clean
+.PHONY: help install demo test test-fast bench sample-data config-schema three-assets docs-view3d clean
 
 help: ## List the targets
 	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | sed -E 's/:.*## /\t/' | awk -F'\t' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -42,6 +42,23 @@ sample-data: $(STAMP) ## Re-render sample_data/box from sample_data/box.scene.js
 
 config-schema: $(STAMP) ## Rebuild shapesil_cli/config.schema.json from the option declarations
 	$(BIN)/python -m shapesil_cli.config_schema
+
+# three.js for the report's 3D panel, from the npm registry at these pinned versions
+THREE_VERSION   := 0.182.0
+ESBUILD_VERSION := 0.27.2
+ASSETS          := stages/report_assets
+
+three-assets: ## Rebuild stages/report_assets/three.min.js (+ licence) from npm three@THREE_VERSION
+	tmp=$$(mktemp -d); trap 'rm -rf "$$tmp"' EXIT; \
+	cp $(ASSETS)/three-entry.js "$$tmp"/ && cd "$$tmp" && npm init -y >/dev/null && \
+	npm install --no-audit --no-fund --silent three@$(THREE_VERSION) esbuild@$(ESBUILD_VERSION) && \
+	./node_modules/.bin/esbuild three-entry.js --bundle --format=iife --minify --legal-comments=none \
+	  --target=es2020 --log-level=warning --outfile=three.min.js \
+	  --banner:js="/* three.js $(THREE_VERSION) (npm three@$(THREE_VERSION), with examples/jsm OrbitControls), bundled by esbuild $(ESBUILD_VERSION) from three-entry.js. MIT licence: LICENSE-three.txt */" && \
+	cd - >/dev/null && cp "$$tmp"/three.min.js $(ASSETS)/three.min.js && cp "$$tmp"/node_modules/three/LICENSE $(ASSETS)/LICENSE-three.txt
+
+docs-view3d: $(STAMP) ## Re-shoot docs/img/report-3d.png: the sample run's report page in headless Chromium
+	$(BIN)/python docs/img/make_report_3d_picture.py $(OUT)/docs-view3d docs/img/report-3d.png
 
 clean: ## Remove outputs and the virtual environment
 	rm -rf $(OUT) $(VENV) *.egg-info .pytest_cache

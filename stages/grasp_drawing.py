@@ -48,32 +48,34 @@ def _box(lo, hi):
     return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
 
 
-def segments(grasp):
-    """(M, 2, 3) world line segments: the finger boxes (closed to the contact width), the palm's front face,
-    the closing line between the contacts and the approach from the pre-grasp pose."""
-    g, w = grasp["gripper"], grasp["width"]
-    tip, root = g.pad_length / 2, g.pad_length / 2 - g.finger_length
-    segs = []
-    for s in (1, -1):
-        c = _box([-g.finger_width / 2, s * w / 2 + min(0, s) * g.finger_thickness, root],
-                 [g.finger_width / 2, s * w / 2 + max(0, s) * g.finger_thickness, tip])
-        segs += [(c[i], c[j]) for i, j in _BOX_EDGES]
-    px, py = g.palm[0] / 2, g.palm[1] / 2
-    face = np.array([[-px, -py, root], [px, -py, root], [px, py, root], [-px, py, root]])
-    segs += [(face[i], face[(i + 1) % 4]) for i in range(4)]
-    segs.append((np.array([0.0, -w / 2, 0.0]), np.array([0.0, w / 2, 0.0])))
-    segs.append((np.array([0.0, 0.0, root - grasp["approach_distance"]]), np.array([0.0, 0.0, root])))
-    local = np.array(segs)
-    return apply(grasp["T"], local.reshape(-1, 3)).reshape(-1, 2, 3)
-
-
-def _finger_boxes(grasp):
-    """(2, 8, 3) corners of both fingers, closed to the contact width, in the world frame."""
+def gripper_parts(grasp):
+    """The gripper of ``grasp`` in the world frame, as arrays: ``fingers`` (2, 8, 3) the
+    corners of both finger boxes, closed to the contact width (corner ``4 i + 2 j + k``
+    is at the i-th x, j-th y, k-th z bound of the finger in the gripper frame); ``palm``
+    (4, 3) the palm's front face, a loop; ``closing`` (2, 3) the closing line between the
+    contacts; ``approach`` (2, 3) from the pre-grasp pose to the palm's face."""
     g, w = grasp["gripper"], grasp["width"]
     tip, root = g.pad_length / 2, g.pad_length / 2 - g.finger_length
     boxes = [_box([-g.finger_width / 2, s * w / 2 + min(0, s) * g.finger_thickness, root],
                   [g.finger_width / 2, s * w / 2 + max(0, s) * g.finger_thickness, tip]) for s in (1, -1)]
-    return apply(grasp["T"], np.concatenate(boxes)).reshape(2, 8, 3)
+    px, py = g.palm[0] / 2, g.palm[1] / 2
+    T = grasp["T"]
+    return {
+        "fingers": apply(T, np.concatenate(boxes)).reshape(2, 8, 3),
+        "palm": apply(T, np.array([[-px, -py, root], [px, -py, root], [px, py, root], [-px, py, root]])),
+        "closing": apply(T, np.array([[0.0, -w / 2, 0.0], [0.0, w / 2, 0.0]])),
+        "approach": apply(T, np.array([[0.0, 0.0, root - grasp["approach_distance"]], [0.0, 0.0, root]])),
+    }
+
+
+def segments(grasp):
+    """(M, 2, 3) world line segments: the finger boxes (closed to the contact width), the palm's front face,
+    the closing line between the contacts and the approach from the pre-grasp pose."""
+    p = gripper_parts(grasp)
+    segs = [(box[i], box[j]) for box in p["fingers"] for i, j in _BOX_EDGES]
+    segs += [(p["palm"][i], p["palm"][(i + 1) % 4]) for i in range(4)]
+    segs += [tuple(p["closing"]), tuple(p["approach"])]
+    return np.array(segs)
 
 
 def view_overlays(grasps, camera, world_from_camera):
@@ -87,7 +89,7 @@ def view_overlays(grasps, camera, world_from_camera):
     cam_from_world = invert(world_from_camera)
     for k, gr in enumerate(grasps or []):
         polys = []
-        for box in _finger_boxes(gr):
+        for box in gripper_parts(gr)["fingers"]:
             c = apply(cam_from_world, box)
             if (c[:, 2] > 1e-9).all():
                 uv = camera.project(c)

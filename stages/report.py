@@ -22,13 +22,15 @@ was made from):
 * ``index.html``: one page with the warnings, the quality block (confidence and
   what it means, per-view IoU and outline distances), those pictures, the
   parameters beside the truth's written in the fit's form where a truth exists
-  (``stages.evaluate.truth_in_form_of``), the evaluation, the fit diagnostics.
+  (``stages.evaluate.truth_in_form_of``), the evaluation, the fit diagnostics; and
+  the interactive 3D view (``stages.report_view3d``, its scripts in ``view3d/``).
 
 For a batch results folder (``summary.json`` from ``shapesil batch``):
 ``index.html`` with the summary table (sortable by clicking a header; confidence
 and warnings per dataset), a thumbnail per dataset linking to its own page
 (drawn from the views its fit used: the segmented copy when batch segmented),
-failures first, and histograms of the error metrics.
+failures first, and histograms of the error metrics. Each dataset's page has its 3D
+view; the pages share one copy of its scripts, the index's ``view3d/``.
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stages import grasp_drawing
+from stages import grasp_drawing, report_view3d
 from stages.errors import ShapesilError
 from stages.formats.fileformats import atomic_dir, check_output, encode_png, load_json, read_json, read_ply, resolve
 from stages.formats.superquadric_file import read_superquadric
@@ -891,14 +893,15 @@ def _evaluation_html(evaluation):
 
 
 def run_page_html(title, x, units, fit, quality, truth_x, truth_volume, evaluation, view_rows, cloud_png, notes,
-                  sources, extra_html=""):
+                  sources, extra_html="", view3d_html=""):
     """The run's page. ``view_rows``: (view name, agreement dict, PNG path, colours); ``extra_html``
-    a section of other drawings (the grasps)."""
+    a section of other drawings (the grasps); ``view3d_html`` the 3D view, after the quality block."""
     warnings = list(fit.get("warnings") or []) if fit else []
     body = [f"<h1>{_e(title)}</h1>", f'<p class="muted">units: {_e(units)}; angles in radians; '
             f"world_from_sq = Rz(phi) Ry(theta) Rz(psi), centre (px, py, pz)</p>"]
     body.append(_warnings_html(warnings, notes))
     body.append(_quality_html(quality, warnings, view_rows))
+    body.append(view3d_html)
     if view_rows:
         body.append(_views_html(view_rows))
     body.append(_parameters_html(x, truth_x, truth_volume))
@@ -926,8 +929,9 @@ def view_outline(x, view, silhouette, resolution=128):
     return projected_outline(x, view.camera, view.world_from_camera, resolution), {}
 
 
-def build_run_report(inputs, out_dir, title=None, resolution=128):
-    """Write a run's pictures and index.html into ``out_dir`` (an existing folder).
+def build_run_report(inputs, out_dir, title=None, resolution=128, view3d_assets=None):
+    """Write a run's pictures and index.html into ``out_dir`` (an existing folder); the 3D
+    view's scripts into ``view3d_assets`` (default ``out_dir/view3d``) unless they are there.
 
     Returns a dict: files written, per-view agreement, each view's picture window
     and colours ("pictures"), the evaluation, and the first view's thumbnail
@@ -981,13 +985,15 @@ def build_run_report(inputs, out_dir, title=None, resolution=128):
                                                              paint=grasp_drawing.axes_painter(grasps)))
         files.append(out_dir / "cloud.png")
         cloud_png = "cloud.png"
+    view3d_html, view3d_files = report_view3d.build_panel(inputs, out_dir, grasps, view3d_assets)
+    files += view3d_files
     sources = [("superquadric", str(inputs.superquadric.resolve())),
                ("cloud", str(inputs.cloud.resolve()) if inputs.cloud else None),
                ("views", str(Path(inputs.views).resolve()) if inputs.views else None),
                ("truth", str(Path(inputs.truth).resolve()) if inputs.truth else None)]
     page = run_page_html(title or inputs.run_dir.resolve().name, x, units, fit, doc.get("quality"), truth_x,
                          truth_volume, evaluation, view_rows, cloud_png, inputs.notes, sources,
-                         grasp_drawing.html_section(grasps))
+                         grasp_drawing.html_section(grasps), view3d_html)
     (out_dir / "index.html").write_text(page, encoding="utf-8")
     files.append(out_dir / "index.html")
     return {"files": files, "views": {n: a for n, a, _, _ in view_rows}, "pictures": pictures,
@@ -1048,7 +1054,8 @@ def batch_index_html(summary, entries, hist_png, title):
         ev = r.get("evaluation") or {}
         pr = r.get("params") or {}
         thumb = f'<a href="{_e(e["page"])}"><img class="thumb" src="{_e(e["thumb"])}" width="{THUMB_WIDTH}" alt="{_e(r.get("name"))}"></a>' if e.get("thumb") else ""
-        name = f'<a href="{_e(e["page"])}">{_e(r.get("name"))}</a>' if e.get("page") else _e(r.get("name"))
+        name = (f'<a href="{_e(e["page"])}">{_e(r.get("name"))}</a> <a class="muted" href="{_e(e["page"])}#view3d">3D</a>'
+                if e.get("page") else _e(r.get("name")))
         msg = r.get("error") or ("skipped (unchanged)" if r.get("skipped") else "")
         if r.get("log") and status == "failed":
             msg = f'{_e(msg)} (<a href="{_e(e["log"])}">log</a>)' if e.get("log") else _e(msg)
@@ -1077,7 +1084,8 @@ def _dataset_page(job):
     try:
         page_dir.mkdir(parents=True, exist_ok=True)
         inputs = find_run_inputs(run_dir, views, truth)
-        res = build_run_report(inputs, page_dir, title=name, resolution=resolution)
+        res = build_run_report(inputs, page_dir, title=name, resolution=resolution,
+                               view3d_assets=out_dir / report_view3d.ASSETS_DIR)
         thumb = None
         if res["overlay"] is not None:
             tp = out_dir / "thumbs" / f"{k:05d}.png"
@@ -1133,6 +1141,8 @@ def build_batch_report(results_dir, out_dir, pages=True, progress=None, resoluti
         if progress:
             progress(done, len(page_jobs), entries[k]["row"].get("name"))
 
+    if page_jobs:  # one copy of the 3D view's scripts for every dataset page
+        report_view3d.write_assets(out_dir / report_view3d.ASSETS_DIR)
     jobs = jobs or os.cpu_count() or 1
     if jobs > 1 and len(page_jobs) > 1:
         from concurrent.futures import ProcessPoolExecutor, as_completed
