@@ -20,8 +20,10 @@ from .options import jobs_option, log, output_option, overwrite_option, progress
 @click.option("--pages/--no-pages", default=True, show_default=True,
               help="Batch only: also draw each dataset's own page (thumbnails come from them).")
 @jobs_option("Batch only: processes drawing the dataset pages")
+@click.option("--open", "open_page", is_flag=True,
+              help="Open index.html in the default web browser once written (a message when there is none).")
 @overwrite_option
-def report(run_dir, output, views, truth, pages, jobs, overwrite):
+def report(run_dir, output, views, truth, pages, jobs, open_page, overwrite):
     """Draw pictures and an HTML page of RUN_DIR.
 
     RUN_DIR is a `shapesil reconstruct` output (superquadric.json, cloud.ply): one
@@ -30,7 +32,9 @@ def report(run_dir, output, views, truth, pages, jobs, overwrite):
     hides them), the cloud with the superquadric in three orthographic views, and
     index.html with the warnings, the confidence and what it means, per-view IoU,
     the parameters beside the truth's in the same form, fit diagnostics and,
-    where truth exists, the evaluation.
+    where truth exists, the evaluation; and a 3D view to turn in the hands (cloud,
+    superquadric, cameras with their images and silhouettes, support plane, grasps,
+    truth), which works from the file, offline.
 
     RUN_DIR may also be a `shapesil batch` results folder (summary.json): then
     index.html is a sortable table of every dataset, failures first, with
@@ -42,6 +46,7 @@ def report(run_dir, output, views, truth, pages, jobs, overwrite):
       shapesil report out/ -o out-report/
       shapesil report out/ --views capture/views.json --truth capture/truth.json -o out-report/
       shapesil report results/ -o results-report/
+      shapesil report out/ -o out-report/ --open
     """
     res = run_report(run_dir, output, views, truth, overwrite, pages, progress_printer("report"), jobs)
     for note in res.get("notes", []):
@@ -51,3 +56,19 @@ def report(run_dir, output, views, truth, pages, jobs, overwrite):
             log.info("view %s: IoU %.4f, outline %.2f px mean, %.2f px max", name, agr["iou"],
                      agr["outline_mean_px"] or 0, agr["outline_max_px"] or 0)
     click.echo(res["index"])
+    if open_page:
+        open_in_browser(res["index"])
+
+
+def open_in_browser(path):
+    """Open ``path`` in the default web browser; say so on stderr when there is none (not an error)."""
+    import webbrowser
+    from pathlib import Path
+
+    url = Path(path).resolve().as_uri()
+    try:
+        opened = webbrowser.open(url)
+    except webbrowser.Error:
+        opened = False
+    if not opened:
+        click.echo(f"no web browser found to open the report: open {url} in one", err=True)

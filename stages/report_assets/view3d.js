@@ -279,7 +279,7 @@
         var on = k < 0 || i === k;
         o.solid.opacity = on ? 1 : 0.12; o.edge.opacity = on ? 1 : 0.12; o.palm.opacity = on ? 0.3 : 0.05;
         o.solid.emissive = new T.Color(i === k ? 0x555555 : 0x000000);
-        o.solid.depthWrite = on; o.group.renderOrder = i === k ? 4 : 3;
+        o.solid.depthWrite = on; o.group.renderOrder = i === k ? 4 : 0;
         o.li.classList.toggle('picked', i === k); o.li.setAttribute('aria-pressed', String(i === k));
       });
       if (info) {
