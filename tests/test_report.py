@@ -363,7 +363,7 @@ def test_explicit_views_and_truth_and_no_views(perfect, tmp_path):
     res = CliRunner().invoke(cli, ["report", str(run), "-o", str(tmp_path / "r1")])
     assert res.exit_code == 0, res.output
     assert "views not found (give --views)" in res.stderr
-    assert sorted(p.name for p in (tmp_path / "r1").iterdir()) == [".shapesil-output.json", "cloud.png", "index.html"]
+    assert sorted(p.name for p in (tmp_path / "r1").iterdir()) == [".shapesil-output.json", "cloud.png", "index.html", "view3d"]
     res = CliRunner().invoke(cli, ["report", str(run), "-o", str(tmp_path / "r2"), "-q",
                                    "--views", str(views_path), "--truth", str(root / "capture" / "truth.json")])
     assert res.exit_code == 0, res.output

@@ -204,7 +204,8 @@ def test_a_typical_run_page_stays_under_3_mb(sample_page):
 
 @pytest.fixture(scope="module")
 def browser():
-    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is in the test extra")
+    from playwright import sync_api   # the test extra; it drives the system's Chromium, never its own download
+
     if not Path(CHROMIUM).is_file():
         pytest.fail("chromium not found: the 3D view's tests drive the system's headless Chromium "
                     "(apt-get install -y chromium; .ci/run installs it)")
