@@ -20,10 +20,10 @@ from .options import jobs_option, log, output_option, overwrite_option, progress
 @click.option("--pages/--no-pages", default=True, show_default=True,
               help="Batch only: also draw each dataset's own page (thumbnails come from them).")
 @jobs_option("Batch only: processes drawing the dataset pages")
-@click.option("--open", "open_page", is_flag=True,
+@click.option("--open", "open", is_flag=True,
               help="Open index.html in the default web browser once written (a message when there is none).")
 @overwrite_option
-def report(run_dir, output, views, truth, pages, jobs, open_page, overwrite):
+def report(run_dir, output, views, truth, pages, jobs, open, overwrite):  # noqa: A002 (the flag is --open)
     """Draw pictures and an HTML page of RUN_DIR.
 
     RUN_DIR is a `shapesil reconstruct` output (superquadric.json, cloud.ply): one
@@ -56,7 +56,7 @@ def report(run_dir, output, views, truth, pages, jobs, open_page, overwrite):
             log.info("view %s: IoU %.4f, outline %.2f px mean, %.2f px max", name, agr["iou"],
                      agr["outline_mean_px"] or 0, agr["outline_max_px"] or 0)
     click.echo(res["index"])
-    if open_page:
+    if open:
         open_in_browser(res["index"])
 
 
