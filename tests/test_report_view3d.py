@@ -244,11 +244,11 @@ def test_the_sample_page_in_chromium(browser, sample_page, tmp_path):
     page, errors, requests = open_page(browser, sample_page)
     shot = canvas(page)
     drawn = changed(shot, BACKGROUND[None, None, :])
-    assert drawn > 0.10 * shot.shape[0] * shot.shape[1], drawn        # measured 0.128 of the canvas
+    assert drawn > 0.10 * shot.shape[0] * shot.shape[1], drawn        # measured 0.133 of the canvas
     # a layer switched off changes the pixels; on again, they come back
     for layer in ("cameras", "superquadric", "cloud", "grasps", "plane"):
         page.locator(f"input[data-layer='{layer}']").uncheck()
-        assert changed(canvas(page), shot) > 1000, layer               # measured 1718 (cloud) to 38169 (plane)
+        assert changed(canvas(page), shot) > 1000, layer               # measured 1532 (cloud) to 40928 (plane)
         page.locator(f"input[data-layer='{layer}']").check()
     assert changed(canvas(page), shot) == 0
     # picking a grasp in the list highlights it (the others fade)
@@ -256,7 +256,7 @@ def test_the_sample_page_in_chromium(browser, sample_page, tmp_path):
     item.click()
     assert item.get_attribute("aria-pressed") == "true" and "picked" in item.get_attribute("class")
     picked = canvas(page)
-    assert changed(picked, shot) > 4000                                  # measured 8098
+    assert changed(picked, shot) > 4000                                  # measured 8280
     item.click()                                                         # again: all as drawn
     assert item.get_attribute("aria-pressed") == "false" and changed(canvas(page), shot) == 0
     # orbit with the mouse, then reset
@@ -265,7 +265,7 @@ def test_the_sample_page_in_chromium(browser, sample_page, tmp_path):
     page.mouse.down()
     page.mouse.move(box["x"] + 450, box["y"] + 250, steps=5)
     page.mouse.up()
-    assert changed(canvas(page), shot) > 30000                           # measured 74069
+    assert changed(canvas(page), shot) > 30000                           # measured 77678
     page.locator("button[data-action='reset']").click()
     assert changed(canvas(page), shot) <= 10                             # measured 0
     page.locator("ol.v3-grasps li[data-grasp='0']").click()
@@ -276,7 +276,7 @@ def test_the_sample_page_in_chromium(browser, sample_page, tmp_path):
     docs = cv2.imread(str(PROJECT / "docs" / "img" / "report-3d.png")).astype(int)
     mine = cv2.imread(str(tmp_path / "report-3d.png")).astype(int)
     assert docs.shape == mine.shape
-    assert changed(docs, mine) < 0.02 * docs.shape[0] * docs.shape[1]   # measured 0.0014 of it
+    assert changed(docs, mine) < 0.02 * docs.shape[0] * docs.shape[1]   # measured 0: SwiftShader draws the same pixels each time
     page.close()
 
 
@@ -292,6 +292,6 @@ def test_a_batch_dataset_page_shares_the_index_scripts(browser, capture, tmp_pat
     assert (rep / "view3d" / "three.min.js").is_file() and not (rep / "datasets" / "one" / "view3d").exists()
     assert 'href="datasets/one/index.html#view3d">3D</a>' in (rep / "index.html").read_text()
     page, errors, requests = open_page(browser, rep / "datasets" / "one" / "index.html")
-    assert changed(canvas(page), BACKGROUND[None, None, :]) > 10_000
+    assert changed(canvas(page), BACKGROUND[None, None, :]) > 30_000     # measured 42133
     assert not errors and all(u.startswith(("file://", "data:")) for u in requests), (errors, requests)
     page.close()

@@ -215,7 +215,7 @@
       S.grasps.forEach(function (gr) {
         var grp = new T.Group(), solid = new T.MeshStandardMaterial({ color: gr.colour, roughness: 0.5, side: T.DoubleSide, transparent: true, opacity: 1 });
         var edge = new T.LineBasicMaterial({ color: 0x222222, transparent: true, opacity: 1 });
-        var palm = new T.MeshStandardMaterial({ color: gr.colour, roughness: 0.5, side: T.DoubleSide, transparent: true, opacity: 0.3, depthWrite: false });
+        var palm = new T.MeshStandardMaterial({ color: gr.colour, roughness: 0.5, side: T.DoubleSide, transparent: true, opacity: 0.18, depthWrite: false });
         var w = Math.max(gr.width, R * 0.05), r = Math.max(R * 0.008, w * 0.02);
         gr.fingers.forEach(function (box) {
           var g = new T.BufferGeometry(), idx = [];
@@ -277,7 +277,7 @@
       picked = k;
       graspObjs.forEach(function (o, i) {
         var on = k < 0 || i === k;
-        o.solid.opacity = on ? 1 : 0.12; o.edge.opacity = on ? 1 : 0.12; o.palm.opacity = on ? 0.3 : 0.05;
+        o.solid.opacity = on ? 1 : 0.12; o.edge.opacity = on ? 1 : 0.12; o.palm.opacity = on ? 0.18 : 0.04;
         o.solid.emissive = new T.Color(i === k ? 0x555555 : 0x000000);
         o.solid.depthWrite = on; o.group.renderOrder = i === k ? 4 : 0;
         o.li.classList.toggle('picked', i === k); o.li.setAttribute('aria-pressed', String(i === k));
@@ -315,13 +315,27 @@
         out.push(new T.Vector3(c.x + a * r, c.y + b * r, c.z + e * r)); }); }); });
       return out;
     }
-    function homeDirection() {  // from the cameras' side, raised, turned a little so no camera looks straight on
-      var d = new T.Vector3();
-      S.cameras.forEach(function (c) { d.add(v3(c.centre).sub(centre).normalize()); });
-      d.addScaledVector(up, -d.dot(up));
-      if (d.length() < 1e-6) d.copy(u);
-      d.normalize();
-      d.applyAxisAngle(up, 0.35);
+    function homeDirection() {
+      // cameras on one side: from their side, turned a little so none looks straight on; cameras all
+      // around: from the middle of the widest gap between them, so none stands between you and the object
+      var az = [], m = new T.Vector3();
+      S.cameras.forEach(function (c) {
+        var d = v3(c.centre).sub(centre); d.addScaledVector(up, -d.dot(up));
+        if (d.length() < 1e-9 * R) return;
+        d.normalize(); m.add(d); az.push(Math.atan2(d.dot(v), d.dot(u)));
+      });
+      var a = 0.6;
+      if (az.length && m.length() > 0.5 * az.length) {
+        a = Math.atan2(m.dot(v), m.dot(u)) + 0.35;
+      } else if (az.length) {
+        az.sort(function (x, y) { return x - y; });
+        var best = -1;
+        for (var i = 0; i < az.length; i++) {
+          var next = i + 1 < az.length ? az[i + 1] : az[0] + 2 * Math.PI, gap = next - az[i];
+          if (gap > best) { best = gap; a = az[i] + gap / 2; }
+        }
+      }
+      var d = u.clone().multiplyScalar(Math.cos(a)).addScaledVector(v, Math.sin(a));
       return d.multiplyScalar(Math.cos(0.7)).addScaledVector(up, Math.sin(0.7)).normalize();
     }
     function home() {
