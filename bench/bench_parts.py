@@ -247,16 +247,22 @@ def surface_voxels(views, masks, centre, radius, n=96, keep_points=5000, seed=0)
 def scene_row(seed, family, condition, views, placement, parts, max_parts, peer, cells):
     cap = ps.parts_capture(seed, condition, family, views, placement)
     opt = options(parts, max_parts, cap.support_plane)
-    t0, c0 = time.perf_counter(), time.process_time()
-    r = reconstruct_viewset(cap.views, opt, masks=cap.masks)
-    dt, dc = time.perf_counter() - t0, time.process_time() - c0
-    X = parts_of(r)
     suite = cap.doc["suite"]
     row = {"seed": seed, "family": suite["family"], "true_parts": suite["parts"], "condition": condition,
-           "views": views, "placement": placement, "rest_pose": suite["rest_pose"], "size_m": suite["size_m"],
-           "found_parts": int(len(X)), "confidence": float(r.quality["confidence"]), "t_reconstruct": dt,
-           "cpu_reconstruct": dc,
-           "parts": X.tolist()}
+           "views": views, "placement": placement, "rest_pose": suite["rest_pose"], "size_m": suite["size_m"]}
+    t0, c0 = time.perf_counter(), time.process_time()
+    try:
+        r = reconstruct_viewset(cap.views, opt, masks=cap.masks)
+    except Exception as exc:   # the method stopped: counted as IoU 0, no parts, confidence 0, and said
+        row.update(error=f"{type(exc).__name__}: {exc}", found_parts=0, confidence=0.0, iou=0.0, shape_iou=0.0,
+                   t_reconstruct=time.perf_counter() - t0, cpu_reconstruct=time.process_time() - c0, parts=[])
+        if peer:
+            row["peer_cloud"] = np.zeros((0, 3)).tolist()
+        return row
+    dt, dc = time.perf_counter() - t0, time.process_time() - c0
+    X = parts_of(r)
+    row.update(found_parts=int(len(X)), confidence=float(r.quality["confidence"]), t_reconstruct=dt,
+               cpu_reconstruct=dc, parts=X.tolist())
     row.update(score(X, cap.scene.solid, cells))
     if peer:
         row["peer_cloud"] = surface_voxels(cap.views, cap.masks, r.carve_info["sphere_centre"],
@@ -295,11 +301,15 @@ def run_peer(rows, peer_path, python, cells):
     from stages.sim.simulate import scene_from_dict
 
     with tempfile.TemporaryDirectory() as tmp:
-        np.savez(Path(tmp) / "in.npz", **{key(r): np.asarray(r["peer_cloud"]) for r in rows})
+        np.savez(Path(tmp) / "in.npz", **{key(r): np.asarray(r["peer_cloud"]) for r in rows if len(r["peer_cloud"])})
         subprocess.run([python, __file__, "--peer-worker", str(peer_path), str(Path(tmp) / "in.npz"),
                         str(Path(tmp) / "out.npz")], check=True)
         res = np.load(Path(tmp) / "out.npz")
         for r in rows:
+            if key(r) not in res.files:   # no cloud (the method under test stopped before carving)
+                r.pop("peer_cloud")
+                r.update(peer_iou=0.0, peer_parts=0, peer_failed=True)
+                continue
             v = res[key(r)]
             r.pop("peer_cloud")
             if not np.all(np.isfinite(v)):
@@ -420,6 +430,11 @@ def run_parts(args, seeds):
     print(f"\nconfident wrong (confidence >= {CONFIDENT} with union IoU < {WRONG_BELOW}): {len(wrong)} of {len(rows)}"
           + ("".join(f"\n  {r['condition']}, {r['views']} views, {r['placement']}: seed {r['seed']} {r['family']} "
                      f"IoU {r['iou']:.3f} confidence {r['confidence']:.2f}" for r in wrong)))
+    errors = [r for r in rows if "error" in r]
+    if errors:
+        print(f"\nreconstruction stopped with an error on {len(errors)} scene(s) (counted as IoU 0, confidence 0):"
+              + "".join(f"\n  {r['condition']}, {r['views']} views, {r['placement']}: seed {r['seed']} {r['family']}: "
+                        f"{r['error']}" for r in errors))
     if peer:
         failed = sum(r.get("peer_failed", False) for r in rows)
         if failed:

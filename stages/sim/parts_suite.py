@@ -5,7 +5,8 @@ Families (:data:`FAMILIES`), each with seeded proportions and part types:
 - ``mug``: a body (a cylinder, or a superquadric with rounded rims) and a handle
   (a box or a rounded box) on its side: 2 parts;
 - ``bottle``: a body and a neck, half of them with a cap: 2-3 parts;
-- ``hammer``: a handle (a cylinder) and a head (a box or a rounded box) across its end: 2 parts;
+- ``hammer``: a handle (a cylinder, flush with the head's underside) and a head (a box or a rounded box)
+  across its end: 2 parts;
 - ``drill``: a body, a barrel (a cylinder) out of its front and a grip below it: 3 parts;
 - ``L bracket``: two plates at right angles: 2 parts;
 - ``T handle``: a bar (a cylinder or a box) across the end of a stem: 2 parts;
@@ -123,7 +124,8 @@ def _family_parts(family, rng, s):
         at = (L / 2 - hc / 2, 0.0, 0.0)
         head = (_part("box", at=at, size=[2 * v for v in half]) if rng.random() < 0.5 else
                 _part("superquadric", at=at, params=_rounded_box(half, rng)))
-        return [_part("cylinder", R=ALONG_X, radius=rh, height=L - hc / 2), head]
+        # the handle flush with the head's underside, so that lying flat both touch the table
+        return [_part("cylinder", R=ALONG_X, at=(0.0, 0.0, rh - hc / 2), radius=rh, height=L - hc / 2), head]
     if family == "drill":
         bl, bh, bw = s * u(0.55, 0.72), s * u(0.18, 0.25), s * u(0.14, 0.2)
         rb, lb = bh * u(0.22, 0.35), s * u(0.15, 0.25)
@@ -133,7 +135,7 @@ def _family_parts(family, rng, s):
         barrel = _part("cylinder", R=ALONG_X, at=(bl / 2 + lb / 2 - 0.02 * s, 0, u(-0.15, 0.15) * bh),
                        radius=rb, height=lb + 0.02 * s)
         gat = (-bl / 2 + u(0.15, 0.3) * bl + gx / 2, 0.0, -(bh / 2 + gh / 2 - 0.03 * s))
-        ghalf = [gx / 2, bw * 0.45, (gh + 0.03 * s) / 2]
+        ghalf = [gx / 2, bw / 2, (gh + 0.03 * s) / 2]   # as wide as the body: on its side both touch
         grip = (_part("box", at=gat, size=[2 * v for v in ghalf]) if rng.random() < 0.5 else
                 _part("superquadric", at=gat, params=_rounded_box(ghalf, rng)))
         return [body, barrel, grip]
@@ -182,7 +184,7 @@ REST_POSES = {
     "mug": {"upright": np.eye(3), "on its side, handle up": _rot("y", -90)},
     "bottle": {"upright": np.eye(3), "on its side": _rot("y", 90)},
     "hammer": {"flat": np.eye(3)},
-    "drill": {"on its grip": np.eye(3), "on its side": _rot("x", 90)},
+    "drill": {"on its side": _rot("x", 90)},   # on its grip it would tip over (the grip is behind the centroid)
     "L bracket": {"standing": np.eye(3), "flat": _rot("x", 90)},
     "T handle": {"on its bar": _rot("x", 180), "flat": _rot("x", 90)},
     "two balls": {"upright": np.eye(3)},
