@@ -168,20 +168,28 @@ def visual_hull(masks, views, points, voxels=48, plane=None, pad=0.08):
     return VoxelHull(inside.reshape(n), lo + 0.5 * size, size)
 
 
+_CORNERS = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])
+
+
 def _filled_fraction(idx):
-    """|piece| / volume of the convex hull of its voxels (as unit cubes): 1 for a box-shaped piece."""
+    """|piece| / volume of the convex hull of its voxels taken as unit cubes: 1 for a box.
+
+    Only the piece's boundary voxels can be extreme, so the hull is taken of their corners."""
     if len(idx) < 8:
         return 1.0
-    pts = idx.astype(float)
-    if len(pts) > 3000:
-        pts = pts[np.random.default_rng(0).choice(len(pts), 3000, replace=False)]
+    lo = idx.min(axis=0)
+    grid = np.zeros(idx.max(axis=0) - lo + 3, bool)
+    local = idx - lo + 1
+    grid[tuple(local.T)] = True
+    inner = ndimage.binary_erosion(grid)
+    edge = local[~inner[tuple(local.T)]]
+    if len(edge) > 4000:
+        edge = edge[np.random.default_rng(0).choice(len(edge), 4000, replace=False)]
     try:
-        h = ConvexHull(pts)
+        h = ConvexHull((edge[:, None, :] + _CORNERS[None]).reshape(-1, 3))
     except QhullError:
         return 1.0
-    # the hull of the cubes, from the hull of their centres: volume + half the area (+ the corners' share)
-    cubes = h.volume + 0.5 * h.area + 1.0
-    return float(min(1.0, len(idx) / cubes))
+    return float(min(1.0, len(idx) / h.volume))
 
 
 def _components(idx, shape, min_voxels):
@@ -362,7 +370,7 @@ def refine_union(X0, silhouettes, options=None, refine_options=None, plane=None)
     f_scale = float(getattr(refine_options, "loss_scale", 1.0))
     r0 = model(th0)
     sol = least_squares(lambda t: model(t), th0, jac=lambda t: model(t, jac=True)[1], bounds=(lo, hi),
-                        loss=loss, f_scale=f_scale, max_nfev=opt.evaluations, x_scale="jac")
+                        loss=loss, f_scale=f_scale, max_nfev=opt.evaluations)  # x_scale="jac" stalled (xtol) on sharp parts
     th = sol.x.reshape(K, 11)
     X = []
     for j in range(K):
@@ -434,17 +442,49 @@ class PartsDecision:
     info: dict              # what was tried and why this was chosen
 
 
+def grow_start(X_prev, hull):
+    """ISCO's step on the visual hull: the parts ``X_prev`` and one more, the second-moment
+    superquadric of the largest piece of the hull they leave unexplained (opened by a
+    voxel, so the thin shell of shadows around them does not count); None when nothing is left."""
+    occ = hull.occupied
+    idx = np.argwhere(occ)
+    left = np.zeros_like(occ)
+    left[tuple(idx.T)] = ~sq.union_contains(X_prev, hull.centres(idx))
+    left = ndimage.binary_opening(left, structure=np.ones((3, 3, 3)))
+    pieces = _components(np.argwhere(left), occ.shape, max(8, int(0.01 * len(idx))))
+    if not pieces:
+        return None
+    extra = moment_superquadric(hull.centres(max(pieces, key=len)))
+    return np.vstack([X_prev, extra[None]])
+
+
+def _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, prune):
+    """Refine a start of K parts as a union; returns (parts, disagreement, BIC, refine info)."""
+    X, rinfo = refine_union(X0, silhouettes, opt, refine_options, plane)
+    if prune:
+        X, e = prune_parts(X, masks, views, 0.25 * opt.gain_abs)
+    else:
+        e = disagreement(X, masks, views)
+    return X, e, bic(outline_residuals(X, silhouettes), 11 * len(X)), rinfo
+
+
+def _selection_rule(opt, forced):
+    if forced:
+        return f"forced: --parts {forced}"
+    return (f"auto: K parts replace fewer only when the silhouettes' disagreement (1 - IoU, mean over views) falls "
+            f"by >= {opt.gain:.0%} of its value and by >= {opt.gain_abs:g}, and the BIC of the robust outline "
+            "residuals (11 parameters a part) prefers them; fewer parts that agree as well win")
+
+
 def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_options=None, plane=None):
     """The parts that describe the object: from the one-part answer ``x1`` (11,), the carved
-    cloud (N, 3), the silhouettes (masks, views; and their refinement form)."""
+    cloud (N, 3), the silhouettes (masks, views; and their refinement form). For each number
+    of parts K two starts are refined (the hull cut into K convex pieces, and the best K - 1
+    parts plus the hull they leave unexplained) and the better kept; then the rule decides."""
     opt = options or PartsOptions()
     t0 = time.perf_counter()
     forced = opt.count()
-    info = {"rule": (f"forced: --parts {forced}" if forced else
-                     f"auto: K parts replace fewer only when the silhouettes' disagreement (1 - IoU, mean over views) "
-                     f"falls by >= {opt.gain:.0%} of its value and by >= {opt.gain_abs:g}, and the BIC of the "
-                     f"robust outline residuals (11 parameters a part) prefers them"),
-            "options": asdict(opt)}
+    info = {"rule": _selection_rule(opt, forced), "options": asdict(opt)}
     one = np.asarray(x1, float)[None]
     if forced == 1:
         info.update(chosen=1, reason="forced")
@@ -458,40 +498,43 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
     max_k = forced or opt.max_parts
     partitions = hull_pieces(hull, max_k, 0.0 if forced else opt.split_convexity)
     e1 = disagreement(one, masks, views)
-    best = (one, e1, bic(outline_residuals(one, silhouettes), 11), 1)
+    best = (one, e1, bic(outline_residuals(one, silhouettes), 11))
     tried = [{"parts": 1, "disagreement": e1, "bic": best[2]}]
-    misses = 0
-    for k, pieces in enumerate(partitions, start=1):
-        if k < 2 or not pieces or (forced and k != forced):
-            continue
+    last, misses = one, 0
+    for k in range(2, max_k + 1):
         if misses >= 2:  # two numbers of parts in a row that did not help: more will not either
             break
-        X0 = np.array([moment_superquadric(hull.centres(p)) for p in pieces])
-        X, rinfo = refine_union(X0, silhouettes, opt, refine_options, plane)
-        if not forced:
-            X, ek = prune_parts(X, masks, views, 0.25 * opt.gain_abs)
-        else:
-            ek = disagreement(X, masks, views)
-        bk = bic(outline_residuals(X, silhouettes), 11 * len(X))
-        tried.append({"pieces": k, "parts": len(X), "disagreement": ek, "bic": bk, "refine": rinfo})
-        if len(X) <= best[3] and not forced:  # pruned back: fewer parts that agree as well are the better answer
-            if len(X) < best[3] and ek <= best[1] + 0.25 * opt.gain_abs:
-                best = (X, ek, bk, len(X))
-            misses += 1
-            continue
+        starts = [("cut", partitions[k - 1] if k - 1 < len(partitions) else None), ("grow", grow_start(last, hull))]
+        cands = []
+        for how, start in starts:
+            if start is None:
+                continue
+            X0 = np.array([moment_superquadric(hull.centres(p)) for p in start]) if how == "cut" else start
+            X, ek, bk, rinfo = _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, not forced)
+            cands.append((ek, how, X, bk))
+            tried.append({"start": how, "pieces": k, "parts": len(X), "disagreement": ek, "bic": bk, "refine": rinfo})
+        if not cands:
+            break
+        ek, how, X, bk = min(cands, key=lambda c: c[0])
+        last = X
         if forced:
-            best = (X, ek, bk, len(X))
+            if len(X) == forced:
+                best = (X, ek, bk)
             continue
-        if ek <= best[1] * (1 - opt.gain) and best[1] - ek >= opt.gain_abs and bk < best[2]:
-            best, misses = (X, ek, bk, len(X)), 0
+        if len(X) < len(best[0]) and ek <= best[1] + 0.25 * opt.gain_abs:  # pruned back, agrees as well: simpler
+            best, misses = (X, ek, bk), misses + 1
+        elif (len(X) > len(best[0]) and ek <= best[1] * (1 - opt.gain) and best[1] - ek >= opt.gain_abs
+              and bk < best[2]):
+            best, misses = (X, ek, bk), 0
         else:
             misses += 1
-    if forced and best[3] != forced:
-        raise ShapesilError(f"--parts {forced}: the visual hull could be cut into at most "
-                            f"{max((t['parts'] for t in tried), default=1)} parts")
-    info.update(chosen=best[3], tried=tried, voxel_size=hull.size, time_s=time.perf_counter() - t0,
-                reason="forced" if forced else ("one superquadric explains the silhouettes as well" if best[3] == 1
-                                                else f"{best[3]} parts agree clearly better"))
-    log.info("parts: %d chosen (%s; tried %s), %.0f ms", best[3], info["reason"],
+    if forced and len(best[0]) != forced:
+        raise ShapesilError(f"--parts {forced}: found no start of {forced} parts in the visual hull "
+                            f"(tried up to {max((t['parts'] for t in tried), default=1)})")
+    n = len(best[0])
+    info.update(chosen=n, tried=tried, voxel_size=hull.size, time_s=time.perf_counter() - t0,
+                reason="forced" if forced else ("one superquadric explains the silhouettes as well" if n == 1
+                                                else f"{n} parts agree clearly better"))
+    log.info("parts: %d chosen (%s; tried %s), %.0f ms", n, info["reason"],
              ", ".join(f"{t['parts']}: {t['disagreement']:.3f}" for t in tried), 1000 * info["time_s"])
     return PartsDecision(best[0], info)

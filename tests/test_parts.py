@@ -1,0 +1,147 @@
+"""Several parts: the gate, the cuts of the visual hull, the union refinement, the choice
+of the number of parts, end to end on simulated objects with known truth (exact
+silhouettes; the realistic figures are bench/bench_parts.py's)."""
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from shapesil_cli.main import cli
+from stages.errors import ShapesilError
+from stages.formats.viewset import View, ViewSet
+from stages.geometry import superquadric as sq
+from stages.parts import (PartsOptions, VoxelHull, hull_concavity, hull_pieces, moment_superquadric, parse_parts)
+from stages.reconstruct import ReconstructOptions, reconstruct_viewset
+from stages.sim.scene_suite import centred_orthogonal
+from stages.sim.simulate import render_silhouette, scene_from_dict, simulate_capture
+
+CAMERA = {"width": 800, "height": 600, "fov_deg": 50}
+
+
+def L_shape(s=0.15, t=0.04):
+    return {"type": "union", "parts": [
+        {"type": "box", "size": [s, t, t], "pose": {"position": [0, 0, t / 2]}},
+        {"type": "box", "size": [t, t, s], "pose": {"position": [(s - t) / 2, 0, s / 2]}}]}
+
+
+def hammer():  # the issue's thin object lying on its side: a 12 mm x 240 mm handle along x, a head across one end
+    return {"type": "union", "parts": [
+        {"type": "cylinder", "radius": 0.012, "height": 0.24, "pose": {"position": [0, 0, 0.012],
+                                                                          "euler_zyz_deg": [0, 90, 0]}},
+        {"type": "box", "size": [0.03, 0.1, 0.03], "pose": {"position": [0.12, 0, 0.015]}}]}
+
+
+def balls():
+    return {"type": "union", "parts": [
+        {"type": "sphere", "radius": 0.04, "pose": {"position": [0, 0, 0.04]}},
+        {"type": "sphere", "radius": 0.03, "pose": {"position": [0, 0, 0.11]}}]}
+
+
+def mug(s=0.12):
+    r, h = s * 0.3, s * 0.8
+    return {"type": "union", "parts": [
+        {"type": "cylinder", "radius": r, "height": h, "pose": {"position": [0, 0, h / 2]}},
+        {"type": "box", "size": [s * 0.28, s * 0.08, h * 0.6], "pose": {"position": [r + s * 0.12, 0, h / 2]}}]}
+
+
+ONE_PART = {
+    "box": {"type": "box", "size": [0.08, 0.05, 0.1], "pose": {"position": [0, 0, 0.05], "euler_zyz_deg": [20, 0, 0]}},
+    "cylinder": {"type": "cylinder", "radius": 0.03, "height": 0.12, "pose": {"euler_zyz_deg": [10, 50, 0]}},
+    "ellipsoid": {"type": "ellipsoid", "radii": [0.06, 0.03, 0.02], "pose": {"euler_zyz_deg": [30, 60, 10]}},
+}
+
+
+def capture(obj, distance=0.5):
+    sc = scene_from_dict(centred_orthogonal(obj, distance, camera=CAMERA))
+    views = [View(n, sc.camera, T) for n, T in sc.poses]
+    masks = [render_silhouette(sc.solid, sc.camera, T) for _, T in sc.poses]
+    return sc, ViewSet(views, units="m"), masks
+
+
+def union_iou(X, solid, lo, hi, n=300_000):
+    pts = lo + np.random.default_rng(3).random((n, 3)) * (hi - lo)
+    a, b = sq.union_contains(X, pts), solid.contains(pts)
+    return (a & b).sum() / (a | b).sum()
+
+
+def run(obj, parts="auto"):
+    sc, vs, masks = capture(obj)
+    res = reconstruct_viewset(vs, ReconstructOptions(parts=PartsOptions(parts=parts)), masks=masks)
+    lo, hi = res.points.min(axis=0) - 0.02, res.points.max(axis=0) + 0.02
+    return res, union_iou(res.parts, sc.solid, lo, hi)
+
+
+def test_parse_parts():
+    assert parse_parts("auto") is None and parse_parts("AUTO") is None and parse_parts("3") == 3
+    for bad in ("0", "-1", "two", "2.5", ""):
+        with pytest.raises(ShapesilError, match="expected 'auto' or a whole number"):
+            parse_parts(bad)
+
+
+def test_the_gate_tells_a_convex_hull_from_an_L():
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(3000, 3))
+    sphere = d / np.linalg.norm(d, axis=1, keepdims=True) * [0.05, 0.03, 0.02]
+    assert hull_concavity(sphere) < 0.005
+    u = rng.random((3000, 3))
+    box_a = u * [0.15, 0.04, 0.04]
+    box_b = u * [0.04, 0.04, 0.15] + [0.11, 0, 0]
+    L_pts = np.concatenate([box_a, box_b])
+    assert hull_concavity(L_pts) > 0.2
+
+
+def test_an_L_of_voxels_is_cut_into_its_two_boxes():
+    occ = np.zeros((30, 8, 30), bool)
+    occ[:, :, :8] = True          # the foot
+    occ[22:, :, :] = True         # the upright
+    pieces = hull_pieces(VoxelHull(occ, np.zeros(3), 1.0), 4, 0.95)
+    assert pieces[0] is not None and len(pieces[1]) == 2
+    sizes = sorted(len(p) for p in pieces[1])
+    assert sizes == sorted([30 * 8 * 8, 8 * 8 * 22]) or sizes == sorted([22 * 8 * 8, 8 * 8 * 30])
+    for p in pieces[1]:  # each piece is a box: its moment superquadric has its half-extents
+        x = moment_superquadric(p.astype(float))
+        assert sorted(2 * x[0:3]) == pytest.approx(sorted(p.max(axis=0) - p.min(axis=0) + 1), rel=0.05)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(ONE_PART))
+def test_auto_keeps_one_superquadric_one_part(name):
+    res, iou = run(ONE_PART[name])
+    assert len(res.parts) == 1 and res.parts_info["chosen"] == 1
+    assert iou > 0.97
+
+
+# measured (exact silhouettes, 800x600, three views 0.5 m from the 35.26 deg triad): L 0.992, hammer 0.97,
+# balls 0.997, mug 0.985; one superquadric: 0.44, 0.39, 0.68, 0.73
+@pytest.mark.slow
+@pytest.mark.parametrize("name, obj, bound, one_part_below", [
+    ("L", L_shape(), 0.97, 0.5), ("hammer", hammer(), 0.94, 0.5), ("balls", balls(), 0.98, 0.75),
+    ("mug", mug(), 0.95, 0.8)])
+def test_auto_finds_the_parts_of_objects_one_superquadric_cannot_describe(name, obj, bound, one_part_below):
+    res, iou = run(obj)
+    assert len(res.parts) == 2, res.parts_info
+    assert iou > bound
+    one, iou1 = run(obj, parts="1")
+    assert len(one.parts) == 1 and iou1 < one_part_below
+
+
+@pytest.mark.slow
+def test_forced_counts_and_the_file(tmp_path):
+    sc = scene_from_dict(centred_orthogonal(balls(), 0.5, camera=CAMERA))
+    simulate_capture(sc, tmp_path / "cap")
+    runner = CliRunner()
+    r = runner.invoke(cli, ["reconstruct", str(tmp_path / "cap"), "-o", str(tmp_path / "out")])
+    assert r.exit_code == 0, r.output
+    doc = json.loads((tmp_path / "out" / "superquadric.json").read_text())
+    assert doc["format"] == "shapesil.superquadric/2" and len(doc["parts"]) == 2
+    assert doc["fit"]["parts"]["chosen"] == 2 and "auto" in doc["fit"]["parts"]["rule"]
+    assert len(json.loads(r.stdout)["parts"]) == 2
+    assert doc["volume"] == pytest.approx(sc.solid.volume(), rel=0.05)
+    r = runner.invoke(cli, ["reconstruct", str(tmp_path / "cap"), "-o", str(tmp_path / "one"), "--parts", "1"])
+    assert r.exit_code == 0, r.output
+    assert len(json.loads((tmp_path / "one" / "superquadric.json").read_text())["parts"]) == 1
+    r = runner.invoke(cli, ["reconstruct", str(tmp_path / "cap"), "-o", str(tmp_path / "bad"), "--parts", "two"])
+    assert r.exit_code == 2 and "expected 'auto' or a whole number" in r.output
+    assert not (tmp_path / "bad").exists()
