@@ -362,6 +362,16 @@ class Projector:
         n = A - h[:, None] * B
         hl, X, da, de = support_with_grad(n @ R, a, e)
         W = d + X @ R.T                                   # touching point relative to the camera (world axes)
+        lost = ~(np.einsum("ij,ij->i", B, W) > _TINY)
+        if lost.any():
+            # the touching point is not in front of the camera (a wild start reaches behind it): there the
+            # outline has no support, and Newton's step (over a slope clamped to -_TINY) had thrown h to
+            # ~1e300 and the Jacobian to ~1e278, which overflowed to NaN inside least_squares. NaN instead:
+            # the residuals clip it to their limit with a zero Jacobian row (_finite, nan_to_num)
+            h = np.where(lost, np.nan, h)
+            n = A - h[:, None] * B
+            hl, X, da, de = support_with_grad(n @ R, a, e)
+            W = d + X @ R.T
         Xc = np.einsum("nij,nj->ni", Rcw, W)
         touch = Xc[:, :2] / np.maximum(Xc[:, 2:3], _TINY)
         if dR is None:

@@ -245,3 +245,24 @@ def test_fit_and_batch_take_the_support_plane(tmp_path):
     out = json.loads((tmp_path / "results" / "cap" / "superquadric.json").read_text())
     assert out["fit"]["support_plane"] == [0, 0, 1, 0]
     assert out["parts"][0]["params"]["pz"] - out["parts"][0]["params"]["a3"] == pytest.approx(0.0, abs=2e-5)
+
+
+@pytest.mark.slow
+def test_hammer_lying_on_its_side_reconstructs_without_a_traceback(tmp_path):
+    """Issue 19: a hammer-like union (a cylinder of radius 12 mm, 240 mm long, lying along x, a box
+    across one end) seen from the 35.26-degree triad 0.5 m away ended in ``ValueError: array must
+    not contain infs or NaNs`` from refine's solve. The one-part path must end with a result."""
+    from stages.formats.viewset import read_views
+    from stages.sim.simulate import orthogonal_views, scene_from_dict, simulate_capture
+
+    scene = {"format": "shapesil.scene/1", "units": "m",
+             "object": {"type": "union", "parts": [
+                 {"type": "cylinder", "radius": 0.012, "height": 0.24,
+                  "pose": {"position": [0, 0, 0.012], "euler_zyz_deg": [0, 90, 0]}},
+                 {"type": "box", "size": [0.03, 0.10, 0.03], "pose": {"position": [0.105, 0, 0.015]}}]},
+             "camera": {"width": 640, "height": 480, "fov_deg": 50},
+             "views": orthogonal_views(0.5, focus=[0, 0, 0.012])}
+    views = simulate_capture(scene_from_dict(scene), tmp_path / "cap")
+    result = reconstruct_viewset(read_views(views))
+    assert result.params.shape == (11,) and np.all(np.isfinite(result.params))
+    assert np.isfinite(result.refine_info["residual_px"]["rms_after"])

@@ -313,3 +313,32 @@ def test_a_box_under_pose_error_reaches_its_sharp_corners_by_the_bounded_search(
     assert max(on.params[3:5]) < 0.02
     exact = reconstruct_viewset(cap.true_views, o, masks=cap.exact_masks)
     assert not exact.refine_info["searched_twice"]
+
+
+def test_support_of_a_superquadric_reaching_behind_the_camera_is_nan_not_huge():
+    """Issue 19: a wild start (a needle 35 m long from a diverged thesis fit) reached behind a
+    camera; Newton's step for its image support then divided by a slope clamped to -1e-12 and threw
+    h to ~1e143 and the Jacobian to ~1e155, which overflowed to NaN inside least_squares. Such a
+    row has no support: NaN, which the residuals clip (and zero its Jacobian row)."""
+    from types import SimpleNamespace
+
+    from stages.refine import SupportResiduals
+
+    view = SimpleNamespace(camera_from_world=np.eye(4), focal=500.0)  # at the origin, looking along +z
+    P = Projector([view], np.zeros(3), 1.0)
+    u = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+    R, dR = local_rotation(np.eye(3), np.zeros(3))
+    in_front = np.array([0.1, 0.1, 0.5, 1.0, 1.0, 0, 0, 0, 0, 0, 1.0])   # an ellipsoid, z from 0.5 to 1.5
+    with np.errstate(all="ignore"):
+        h, _, J = P.support(np.zeros(3, int), u, in_front, R, dR)
+        # independent oracle for the ellipsoid in front: tangent plane x = h z through the camera,
+        # h = a1 / sqrt(z0^2 - a3^2) for an ellipsoid centred at (0, 0, z0)
+        assert np.allclose(h, 0.1 / np.sqrt(1.0 - 0.25), rtol=1e-6)
+        assert np.all(np.isfinite(J))
+        behind = in_front.copy()
+        behind[2] = 2.0                                                    # z from -1 to 3: crosses the camera
+        h, _, J = P.support(np.zeros(3, int), u, behind, R, dR)
+        assert not np.isfinite(h).any()
+        probe = SupportResiduals(P, [SimpleNamespace(u=u, h=np.full(3, 0.1), one_sided=np.zeros(3, bool))])
+        r, J = probe(behind, np.eye(3), jac=True)
+    assert np.all(np.abs(r) == 1e6) and np.all(J == 0)
