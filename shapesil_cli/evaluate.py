@@ -22,7 +22,9 @@ from .options import log, overwrite_option, shapesil_command
 def evaluate(superquadric, truth, output, overwrite):
     """Compare SUPERQUADRIC with the ground truth: v_f, volumetric IoU, centre and parameter errors.
 
-    Prints the evaluation as JSON on stdout. The rotation error is modulo the
+    Prints the evaluation as JSON on stdout. With several parts (on either side)
+    the IoU, v_f and centre are the union's, and the parameter errors are given
+    per matched part (part_matches). The rotation error is modulo the
     truth's symmetries (a cylinder: its axis direction only; a sphere: none; a
     box: modulo its 90-degree symmetries). Without --truth, the truth the result
     was made from is used (reconstruct and segment carry it along).
@@ -40,8 +42,11 @@ def evaluate(superquadric, truth, output, overwrite):
         check_output(output, overwrite, inputs=[superquadric, truth])
     t0 = time.perf_counter()
     doc = run_evaluate(superquadric, truth)
-    log.info("evaluate: IoU %.4f, v_f %.4f, centre error %.3g (%.2f%% of the largest half-size), %.0f ms",
+    log.info("evaluate: IoU %.4f, v_f %.4f, centre error %.3g (%.2f%% of the largest half-size)%s, %.0f ms",
              doc["iou"], doc["volume_fraction"], doc["centre_error"], 100 * doc["centre_error_relative"],
+             "" if doc["parts"] == doc["truth_parts"] == 1 else
+             f" of the union of {doc['parts']} part(s) against {doc['truth_parts']} true part(s); "
+             "parameter errors: n/a for several parts (per part in part_matches)",
              1000 * (time.perf_counter() - t0))
     if output:
         write_json(output, doc)

@@ -6,7 +6,10 @@
   seeded random point in each, so a boundary between grid planes is not missed),
   and so invariant to the superquadric's many equal parameterisations;
 - ``centre_error``: distance between the centres, and ``centre_error_relative``
-  the same divided by the truth's largest half-extent;
+  the same divided by the truth's largest half-extent. A centre is the centroid
+  of the solid's volume: a superquadric's own centre for one part (it is
+  centrally symmetric), sampled over the union for several parts (and for a
+  union truth, ``Union.centre``);
 - ``parameters``: per-parameter errors where they mean something, modulo
   symmetry (``orientation_match``). The recovered axes are renamed where they are
   interchangeable (x and y always, all three when either side's exponents are
@@ -19,6 +22,13 @@
   exponents are compared through the same renaming, and the truth is also given
   in the recovered result's form (``truth_in_recovered_form``), so a correct
   result reads equal to it parameter by parameter.
+
+Several parts (a superquadric.json with K > 1 parts, or a union truth): the IoU,
+``volume_fraction`` and centre are the union's; ``parameters`` is None with
+``parameters_note`` saying why, and ``part_matches`` pairs each recovered part
+with a truth part (nearest centres, one-to-one: ``linear_sum_assignment``),
+each pair with its own ``parameters`` (None where the truth part has no
+equivalent superquadric). ``parts`` and ``truth_parts`` count both sides.
 
 ``find_truth`` finds the truth a result was made from: superquadric.json's
 ``fit.truth``, the truth its views.json names, or ``truth.json`` beside the views.
@@ -34,15 +44,20 @@ import numpy as np
 
 from stages.formats.fileformats import format_string
 from stages.formats.solid_file import read_truth
-from stages.formats.superquadric_file import read_superquadric
+from stages.formats.superquadric_file import as_parts, read_superquadric_parts
 from stages.geometry import superquadric as sq
 from stages.geometry.poses import matrix_to_zyz
 
 
 def grid_iou(x, solid, cells=2_000_000):
-    """(iou, recovered volume by grid, true volume by grid) on a joint bounding box."""
+    """(iou, recovered volume by grid, true volume by grid) on a joint bounding box.
+
+    ``x`` is one superquadric (11,) or the union of parts (K, 11); one part draws
+    the very same samples as a (1, 11) stack, so its figures do not depend on the form.
+    """
+    parts = as_parts(x)
     Vt, _ = solid.mesh(48)
-    Vs, _ = sq.mesh(x, resolution=48)
+    Vs = np.concatenate([sq.mesh(xk, resolution=48)[0] for xk in parts])
     lo = np.minimum(Vt.min(axis=0), Vs.min(axis=0))
     hi = np.maximum(Vt.max(axis=0), Vs.max(axis=0))
     pad = 0.01 * (hi - lo).max()
@@ -62,7 +77,7 @@ def grid_iou(x, solid, cells=2_000_000):
         G = np.column_stack([np.repeat(part, len(axes[2]), axis=0), np.tile(axes[2], len(part))])
         G += rng.random(G.shape) * cellsize  # one random point per cell
         A = solid.contains(G)
-        B = sq.contains(x, G)
+        B = sq.union_contains(parts, G)
         inter += np.count_nonzero(A & B)
         union += np.count_nonzero(A | B)
         a_cnt += np.count_nonzero(A)
@@ -224,18 +239,62 @@ def parameter_errors(x, solid):
     return out
 
 
+def union_centroid(X, samples_per_part=32768, seed=0):
+    """(3,) centroid of the volume of the union of the (K, 11) parts ``X``.
+
+    One part: its centre (a superquadric is centrally symmetric). Several: each
+    part's world box sampled with a seeded scrambled Sobol sequence, a sample
+    counted for part k only when it lies in part k and in no earlier part (the
+    shares ``sq.union_volume`` sums), weighted by the box's volume.
+    """
+    X = as_parts(X)
+    if len(X) == 1:
+        return X[0, 8:11].copy()
+    from scipy.stats import qmc
+
+    m = int(math.ceil(math.log2(max(samples_per_part, 2))))
+    moment, volume = np.zeros(3), 0.0
+    for k, x in enumerate(X):
+        lo, hi = sq.world_box(x)
+        pts = lo + qmc.Sobol(3, scramble=True, seed=seed + k).random_base2(m) * (hi - lo)
+        own = sq.contains(x, pts)
+        if k:
+            own[own] = ~sq.union_contains(X[:k], pts[own])
+        w = float(np.prod(hi - lo)) / len(pts)
+        moment += w * pts[own].sum(axis=0)
+        volume += w * np.count_nonzero(own)
+    return moment / volume
+
+
+def match_parts(X, solid):
+    """Pairs (recovered part, truth part) by nearest centres, one-to-one (as many pairs as the
+    smaller side has parts), each with its centre distance and ``parameter_errors``."""
+    from scipy.optimize import linear_sum_assignment
+
+    truth = solid.parts()
+    C = np.array([[float(np.linalg.norm(x[8:11] - t.centre)) for t in truth] for x in X])
+    out = []
+    for i, j in zip(*linear_sum_assignment(C)):
+        out.append({"part": int(i), "truth_part": int(j), "truth_kind": truth[j].kind,
+                    "centre_distance": float(C[i, j]), "parameters": parameter_errors(X[i], truth[j])})
+    return out
+
+
 def evaluate_params(x, solid, cells=2_000_000):
-    """Compare parameter vector x (11,) with a truth Solid; returns the metrics dict."""
-    x = np.asarray(x, dtype=float)
-    iou, _, _ = grid_iou(x, solid, cells)
+    """Compare parameter vector x (11,), or the union of parts (K, 11), with a truth Solid
+    (itself possibly a union); returns the metrics dict."""
+    X = as_parts(x)
+    iou, _, _ = grid_iou(X, solid, cells)
     v_true = float(solid.volume)
-    v_rec = float(sq.volume_of(x))
+    v_rec = float(sq.union_volume(X))
     Vt, _ = solid.mesh(48)
     ext = (Vt.max(axis=0) - Vt.min(axis=0)) / 2
     eq = solid.equivalent_superquadric()
     largest_half = float(eq[0:3].max()) if eq is not None else float(ext.max())
-    centre_err = float(np.linalg.norm(x[8:11] - solid.centre))
-    return {
+    centre = union_centroid(X)
+    centre_err = float(np.linalg.norm(centre - solid.centre))
+    truth_parts = len(solid.parts())
+    out = {
         "iou": float(iou),
         "volume_fraction": v_rec / v_true,
         "volume_recovered": v_rec,
@@ -243,10 +302,20 @@ def evaluate_params(x, solid, cells=2_000_000):
         "centre_error": centre_err,
         "centre_error_relative": centre_err / largest_half,
         "largest_half_extent": largest_half,
-        "centre_recovered": x[8:11].tolist(),
+        "centre_recovered": centre.tolist(),
         "centre_true": solid.centre.tolist(),
-        "parameters": parameter_errors(x, solid),
+        "parameters": None,
+        "parts": len(X),
+        "truth_parts": truth_parts,
     }
+    if len(X) == 1 and truth_parts == 1:
+        out["parameters"] = parameter_errors(X[0], solid)
+    else:
+        out["parameters_note"] = (f"n/a for several parts ({len(X)} recovered, {truth_parts} in the truth): "
+                                  "IoU, volume fraction and centre are the unions'; per-part errors in part_matches "
+                                  "(parts paired by nearest centres)")
+        out["part_matches"] = match_parts(X, solid)
+    return out
 
 
 def find_truth(superquadric_path):
@@ -269,7 +338,7 @@ def find_truth(superquadric_path):
 
 def run_evaluate(superquadric_path, truth_path, cells=2_000_000):
     """File-level entry: returns the evaluation document (shapesil.evaluation/1)."""
-    x, doc = read_superquadric(superquadric_path)
+    x, doc = read_superquadric_parts(superquadric_path)
     solid, tdoc = read_truth(truth_path)
     units = doc.get("units", "m")
     if tdoc.get("units", "m") != units:

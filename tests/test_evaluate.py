@@ -367,3 +367,77 @@ def test_evaluate_a_truth_named_but_missing(small_capture, tmp_path):
     res = CliRunner().invoke(cli, ["evaluate", str(tmp_path / "out" / "superquadric.json")])
     assert res.exit_code == 1 and "truth.json" in res.stderr and len(res.stderr.strip().splitlines()) == 1
     assert "Traceback" not in res.output
+
+
+# --- several parts (issue 19) ----------------------------------------------------------------
+
+def _sphere(r, centre):
+    return np.array([r, r, r, 1.0, 1.0, 0, 0, 0, *centre])
+
+
+def _two_part_truth(X):
+    from stages.geometry.solids import Union
+
+    return Union([SuperquadricSolid(x) for x in X])
+
+
+def test_one_part_iou_draws_the_same_samples_as_a_stack_of_one():
+    x = np.array([0.03, 0.02, 0.05, 0.4, 0.8, 0.3, 0.7, 0.2, 0.01, -0.02, 0.05])
+    truth = Box([0.06, 0.05, 0.09], make_transform(zyz_to_matrix(0.3, 0.7, 0.2), [0.012, -0.02, 0.05]))
+    assert ev.grid_iou(x, truth, 200_000) == ev.grid_iou(x[None], truth, 200_000)
+    one = ev.evaluate_params(x, truth, 200_000)
+    assert one["parts"] == one["truth_parts"] == 1 and "part_matches" not in one
+    assert one["centre_recovered"] == x[8:11].tolist() and one["volume_recovered"] == sq.volume_of(x)
+    assert one["parameters"]["rotation_error_deg"] is not None
+
+
+def test_union_of_two_disjoint_parts_against_the_same_union():
+    X = np.stack([_sphere(0.03, [0, 0, 0.03]),
+                  np.array([0.02, 0.015, 0.01, 0.3, 0.6, 0.5, 0.2, 0.1, 0.09, 0.01, 0.02])])
+    out = ev.evaluate_params(X, _two_part_truth(X), 500_000)
+    vols = np.array([sq.volume_of(x) for x in X])          # disjoint: the union's volume is the sum
+    centroid = (vols[:, None] * X[:, 8:11]).sum(axis=0) / vols.sum()   # each part's centroid is its centre
+    assert out["parts"] == out["truth_parts"] == 2
+    assert out["iou"] > 0.99
+    assert out["volume_recovered"] == pytest.approx(vols.sum(), rel=0.01)
+    assert out["volume_fraction"] == pytest.approx(1.0, abs=0.02)
+    assert np.allclose(out["centre_recovered"], centroid, atol=5e-4)
+    assert out["centre_error"] < 1e-3
+    assert out["parameters"] is None and "n/a for several parts" in out["parameters_note"]
+    pairs = sorted((m["part"], m["truth_part"]) for m in out["part_matches"])
+    assert pairs == [(0, 0), (1, 1)]
+    assert all(m["parameters"]["size_error_relative"] == pytest.approx([0, 0, 0], abs=1e-9)
+               for m in out["part_matches"])
+
+
+def test_union_of_two_overlapping_spheres_counts_the_lens_once():
+    R, d = 0.03, 0.03
+    X = np.stack([_sphere(R, [0, 0, 0]), _sphere(R, [d, 0, 0])])
+    lens = math.pi * (4 * R + d) * (2 * R - d) ** 2 / 12       # the overlap of two equal spheres
+    union = 2 * 4 / 3 * math.pi * R ** 3 - lens
+    truth = _two_part_truth(X)
+    out = ev.evaluate_params(X, truth, 500_000)
+    assert out["volume_recovered"] == pytest.approx(union, rel=0.01)
+    assert out["iou"] > 0.99
+    assert np.allclose(out["centre_recovered"], [d / 2, 0, 0], atol=3e-4)
+    # one sphere only against the union of both: IoU = V_sphere / V_union (a subset of the truth)
+    one = ev.evaluate_params(X[0], truth, 500_000)
+    assert one["iou"] == pytest.approx(4 / 3 * math.pi * R ** 3 / union, abs=0.01)
+    assert one["parts"] == 1 and one["truth_parts"] == 2 and one["parameters"] is None
+    assert len(one["part_matches"]) == 1 and one["part_matches"][0]["truth_part"] == 0
+
+
+def test_evaluate_cli_on_a_multi_part_file_against_a_union_truth(tmp_path):
+    from stages.formats.fileformats import write_json
+    from stages.formats.superquadric_file import superquadric_document
+    from stages.sim.simulate import truth_dict
+
+    X = np.stack([_sphere(0.03, [0, 0, 0.03]), _sphere(0.02, [0.08, 0, 0.02])])
+    write_json(tmp_path / "superquadric.json", superquadric_document(X, labels=["body", "knob"]))
+    write_json(tmp_path / "truth.json", truth_dict(_two_part_truth(X), "m"))
+    res = CliRunner().invoke(cli, ["evaluate", str(tmp_path / "superquadric.json"), "--truth",
+                                   str(tmp_path / "truth.json"), "-o", str(tmp_path / "ev.json")])
+    assert res.exit_code == 0, res.output
+    doc = read_json(tmp_path / "ev.json", "evaluation")
+    assert doc["parts"] == doc["truth_parts"] == 2 and doc["iou"] > 0.98
+    assert "n/a for several parts" in res.stderr or "n/a for several parts" in doc["parameters_note"]
