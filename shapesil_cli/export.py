@@ -34,6 +34,11 @@ def export(superquadric, output, resolution, frame, mass, density, units, name, 
     (written beside it as <name>_mesh.stl) and whose inertia is the superquadric's
     closed-form tensor for --mass or --density. Prints the files written.
 
+    Several parts: the mesh is their union (one watertight surface); a URDF's
+    visual geometry is that union, its collision geometry one mesh per part
+    (<name>_part<k>.stl), its inertia the union's; --frame object is the
+    largest part's frame.
+
     \b
     Examples:
       shapesil export out/superquadric.json -o object.stl
@@ -54,8 +59,9 @@ def export(superquadric, output, resolution, frame, mass, density, units, name, 
     if ext == ".urdf" and mass is None and density is None:
         log.info("no --mass or --density: using density %g kg/m^3 (water)", DEFAULT_DENSITY)
     summary = run_export(superquadric, output, resolution, frame, mass, density, units, name, overwrite)
-    log.info("mesh: %d vertices, %d faces, volume %.6g %s^3 (closed form %.6g, %+.2f%%)",
+    log.info("mesh: %d vertices, %d faces, volume %.6g %s^3 (%s %.6g, %+.2f%%)",
              summary["vertices"], summary["faces"], summary["mesh_volume"], summary["units"],
+             f"the union of {summary['parts']} parts" if "parts" in summary else "closed form",
              summary["volume"], 100 * summary["mesh_volume_error"])
     if "mass" in summary:
         log.info("mass %.6g kg, density %.6g kg/m^3", summary["mass"], summary["density"])

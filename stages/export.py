@@ -21,6 +21,16 @@ beta function). The products of inertia vanish by symmetry, and with density rho
 
     Ixx = rho (My + Mz),  Iyy = rho (Mx + Mz),  Izz = rho (Mx + My).
 
+Several parts (a superquadric.json of K > 1 parts): the mesh is the union's, one
+closed watertight surface (the parts' meshes joined by ``trimesh.boolean.union``
+with the manifold3d engine), its volume within about 1 % of the union's. The URDF
+has one link: its visual geometry is that union mesh (``<stem>_mesh.stl``), its
+collision geometry one closed mesh per part (``<stem>_part<k>.stl``; every part
+with exponents up to 2 is convex, the shape collision checkers handle best), and
+its inertial block the union's (uniform density), from ``union_moments``: each
+part's closed form, minus the overlaps with earlier parts sampled (a seeded Sobol
+sequence), so disjoint parts are exact. Frame "object" is the largest part's frame.
+
 Units: .ply, .stl and .obj carry no unit, so they keep the superquadric's (or
 ``units=``); glTF (.glb) and URDF are defined in metres, so those are converted.
 """
@@ -36,7 +46,7 @@ from scipy.special import betaln
 
 from stages.errors import ShapesilError
 from stages.formats.fileformats import atomic_path, check_output
-from stages.formats.superquadric_file import read_superquadric
+from stages.formats.superquadric_file import largest_part, read_superquadric_parts
 from stages.geometry import superquadric as sq
 from stages.geometry.poses import make_transform, matrix_to_abc
 
@@ -103,6 +113,50 @@ def resolve_mass(volume_m3, mass=None, density=None, what="export"):
     return float(density) * volume_m3, float(density)
 
 
+def union_moments(X, samples_per_part=1 << 16, seed=0):
+    """Volume (float), centroid (3,) and inertia about the centroid (3, 3, world axes, unit
+    density) of the union of the (K, 11) parts ``X``.
+
+    Each part's moments are closed-form; the union is the disjoint sum of each part less
+    the parts before it, so what part k shares with earlier parts is subtracted, sampled
+    in part k's world box with a scrambled Sobol sequence (seeded: the same file gives the
+    same figures). Disjoint parts are therefore exact.
+    """
+    X = np.atleast_2d(np.asarray(X, dtype=float))
+    ref = X[0, 8:11].copy()  # moments about a point near the object, not the world origin
+    vol, first, second = 0.0, np.zeros(3), np.zeros((3, 3))
+    m = int(math.ceil(math.log2(max(samples_per_part, 2))))
+    for k, x in enumerate(X):
+        v = float(sq.volume_of(x))
+        R, c = sq.rotation(x), x[8:11] - ref
+        vol += v
+        first += v * c
+        second += R @ np.diag(second_moments(x[0:3], x[3:5])) @ R.T + v * np.outer(c, c)
+        if k:
+            from scipy.stats import qmc
+
+            lo, hi = sq.world_box(x)
+            pts = lo + qmc.Sobol(3, scramble=True, seed=seed + k).random_base2(m) * (hi - lo)
+            shared = sq.contains(x, pts)
+            shared[shared] = sq.union_contains(X[:k], pts[shared])
+            q = pts[shared] - ref
+            w = float(np.prod(hi - lo)) / len(pts)
+            vol -= w * len(q)
+            first -= w * q.sum(axis=0)
+            second -= w * q.T @ q
+    centroid = first / vol
+    S = second - vol * np.outer(centroid, centroid)   # int (p - c)(p - c)^T dV
+    return vol, centroid + ref, np.trace(S) * np.eye(3) - S
+
+
+def principal_frame(I):
+    """(principal moments (3,), R (3, 3) right-handed): I = R diag(moments) R^T."""
+    w, R = np.linalg.eigh((I + I.T) / 2)
+    if np.linalg.det(R) < 0:
+        R[:, 2] = -R[:, 2]
+    return w, R
+
+
 # --- mesh -------------------------------------------------------------------------------
 
 def superquadric_mesh(x, resolution=DEFAULT_RESOLUTION, frame="world", scale=1.0):
@@ -119,6 +173,23 @@ def superquadric_mesh(x, resolution=DEFAULT_RESOLUTION, frame="world", scale=1.0
         raise ShapesilError(f"resolution must be at least 8, got {resolution}")
     V, F = sq.mesh(x, resolution=int(resolution), frame=frame)
     return trimesh.Trimesh(V * scale, F, process=False)
+
+
+def union_mesh(X, resolution=DEFAULT_RESOLUTION, frame_from_world=None, scale=1.0):
+    """One watertight ``trimesh.Trimesh`` of the union of the (K, 11) parts ``X`` (lengths
+    times ``scale`` first), optionally moved by ``frame_from_world`` (4, 4)."""
+    import trimesh
+
+    parts = [superquadric_mesh(x, resolution, "world", scale) for x in np.atleast_2d(X)]
+    if frame_from_world is not None:
+        for p in parts:
+            p.apply_transform(frame_from_world)
+    if len(parts) == 1:
+        return parts[0]
+    if "manifold" not in trimesh.boolean.engines_available:
+        raise ShapesilError("exporting several parts as one mesh needs the manifold3d package "
+                            "(pip install manifold3d) for the boolean union")
+    return trimesh.boolean.union(parts, engine="manifold")
 
 
 def _mesh_bytes(mesh, ext):
@@ -209,6 +280,55 @@ def urdf_document(x_m, mass, mesh_filename, name="object", frame="world", source
     )
 
 
+def urdf_parts_document(X_m, mass, visual_filename, collision_filenames, name="object", frame="world",
+                        source=None, color=(0.8, 0.25, 0.2, 1.0), link_from_world=None):
+    """The URDF text of a one-link robot for the union of parts ``X_m`` (K, 11) in metres:
+    the union mesh as its visual geometry, one mesh per part as its collision geometry, the
+    union's inertia (uniform density) at its centroid along its principal axes (a diagonal
+    tensor, read the same way by every consumer). Meshes are in the link frame."""
+    T = np.eye(4) if link_from_world is None else np.asarray(link_from_world, float)
+    vol, c, I1 = union_moments(X_m)
+    moments, R = principal_frame(I1 * (mass / vol))
+    xyz = T[:3, :3] @ c + T[:3, 3]
+    rpy = urdf_rpy(T[:3, :3] @ R)
+    link = re.sub(r"[^A-Za-z0-9_]+", "_", name) or "object"
+    note = (f"shapesil export{' of ' + Path(source).name if source else ''}: metres, kilograms; link frame = "
+            f"{frame} frame; the union of {len(X_m)} superquadric parts: visual = the union's mesh, "
+            "collision = one mesh per part")
+    comment = "  <!-- " + xml_comment_text(_xml_attr(note)) + " -->\n"
+    collisions = "".join(
+        f'    <collision name="{_xml_attr(link)}_part{k}">\n'
+        '      <origin xyz="0 0 0" rpy="0 0 0"/>\n'
+        f'      <geometry><mesh filename="{_xml_attr(f)}"/></geometry>\n'
+        "    </collision>\n" for k, f in enumerate(collision_filenames))
+    return (
+        '<?xml version="1.0"?>\n'
+        f'<robot name="{_xml_attr(link)}">\n'
+        + comment +
+        f'  <link name="{_xml_attr(link)}">\n'
+        "    <inertial>\n"
+        f'      <origin xyz="{" ".join(_num(v) for v in xyz)}" rpy="{" ".join(_num(v) for v in rpy)}"/>\n'
+        f'      <mass value="{_num(mass)}"/>\n'
+        f'      <inertia ixx="{_num(moments[0])}" ixy="0" ixz="0" iyy="{_num(moments[1])}" iyz="0" '
+        f'izz="{_num(moments[2])}"/>\n'
+        "    </inertial>\n"
+        "    <visual>\n"
+        '      <origin xyz="0 0 0" rpy="0 0 0"/>\n'
+        f'      <geometry><mesh filename="{_xml_attr(visual_filename)}"/></geometry>\n'
+        f'      <material name="{_xml_attr(link)}_material"><color rgba="{" ".join(_num(v) for v in color)}"/></material>\n'
+        "    </visual>\n"
+        + collisions +
+        "  </link>\n"
+        "</robot>\n"
+    )
+
+
+def urdf_part_paths(urdf_path, count):
+    """Where a several-part URDF's per-part collision meshes go: ``<stem>_part<k>.stl`` beside it."""
+    urdf_path = Path(urdf_path)
+    return [urdf_path.with_name(f"{urdf_path.stem}_part{k}.stl") for k in range(count)]
+
+
 def urdf_mesh_path(urdf_path):
     """Where the URDF's mesh goes: ``<stem>_mesh.stl`` beside it."""
     urdf_path = Path(urdf_path)
@@ -242,7 +362,7 @@ def run_export(superquadric_path, out_path, resolution=DEFAULT_RESOLUTION, frame
                             f"(use one of {', '.join(FORMATS)})")
     if frame not in ("world", "object"):
         raise ShapesilError(f"unknown frame {frame!r} (expected 'world' or 'object')")
-    x, doc = read_superquadric(superquadric_path)
+    X, doc = read_superquadric_parts(superquadric_path)
     src_units = doc.get("units", "m")
     src_scale = unit_scale(src_units, f"{superquadric_path}: units")
     if ext in (".glb", ".urdf"):
@@ -255,9 +375,16 @@ def run_export(superquadric_path, out_path, resolution=DEFAULT_RESOLUTION, frame
     if ext != ".urdf" and (mass is not None or density is not None):
         raise ShapesilError(f"{out_path}: --mass and --density apply to .urdf only")
     targets = [out_path] + ([urdf_mesh_path(out_path)] if ext == ".urdf" else [])
+    if ext == ".urdf" and len(X) > 1:
+        targets += urdf_part_paths(out_path, len(X))
     for t in targets:
         check_output(t, overwrite, inputs=[superquadric_path])
-    check_exportable(x, superquadric_path)
+    for k, x in enumerate(X):
+        check_exportable(x, superquadric_path if len(X) == 1 else f"{superquadric_path}: parts[{k}]")
+    if len(X) > 1:
+        return _export_parts(X, superquadric_path, out_path, ext, targets, resolution, frame, mass, density,
+                             out_units, scale, name)
+    x = X[0]
 
     y = scaled_params(x, scale)
     mesh = superquadric_mesh(y, resolution, frame)
@@ -290,5 +417,53 @@ def run_export(superquadric_path, out_path, resolution=DEFAULT_RESOLUTION, frame
         "files": [str(out_path), str(mesh_path)], "mass": m, "density": rho,
         "centre_of_mass": (y[8:11] if frame == "world" else np.zeros(3)).tolist(),
         "inertia": I_link.tolist(), "link_from_sq": (sq.world_from_sq(y) if frame == "world" else make_transform()).tolist(),
+    })
+    return summary
+
+
+def _export_parts(X, superquadric_path, out_path, ext, targets, resolution, frame, mass, density, out_units, scale,
+                  name):
+    """run_export for several parts: the union's mesh; a URDF with per-part collision meshes."""
+    Y = np.array([scaled_params(x, scale) for x in X])
+    k0 = largest_part(Y)
+    link_from_world = np.eye(4) if frame == "world" else np.linalg.inv(sq.world_from_sq(Y[k0]))
+    mesh = union_mesh(Y, resolution, link_from_world)
+    if not mesh.is_watertight:
+        raise ShapesilError(f"{superquadric_path}: the union of its {len(Y)} parts did not give a watertight mesh "
+                            f"at resolution {resolution}")
+    vol, centroid, I1 = union_moments(Y)
+    summary = {
+        "output": str(out_path), "format": ext[1:], "units": out_units, "frame": frame,
+        "resolution": int(resolution), "vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces)),
+        "volume": float(vol), "mesh_volume": float(mesh.volume), "parts": int(len(Y)),
+    }
+    summary["mesh_volume_error"] = summary["mesh_volume"] / summary["volume"] - 1.0
+    if frame == "object":
+        summary["object_frame"] = f"parts[{k0}] (the largest part)"
+    if ext in MESH_FORMATS:
+        data = _mesh_bytes(mesh, ext)
+        with atomic_path(out_path) as tmp:
+            tmp.write_bytes(data)
+        summary["files"] = [str(out_path)]
+        return summary
+
+    m, rho = resolve_mass(vol, mass, density, str(out_path))
+    mesh_path, part_paths = targets[1], targets[2:]
+    text = urdf_parts_document(Y, m, mesh_path.name, [p.name for p in part_paths], name or out_path.stem, frame,
+                               superquadric_path, link_from_world=link_from_world)
+    blobs = [_mesh_bytes(mesh, ".stl")] + [_mesh_bytes(union_mesh(y[None], resolution, link_from_world), ".stl")
+                                           for y in Y]
+    from contextlib import ExitStack
+
+    with ExitStack() as stack:
+        tmps = [stack.enter_context(atomic_path(t)) for t in [mesh_path, *part_paths, out_path]]
+        for tmp, data in zip(tmps, blobs):
+            tmp.write_bytes(data)
+        tmps[-1].write_text(text, encoding="utf-8")
+    Rl = link_from_world[:3, :3]
+    summary.update({
+        "files": [str(out_path), str(mesh_path), *map(str, part_paths)], "mass": m, "density": rho,
+        "centre_of_mass": (Rl @ centroid + link_from_world[:3, 3]).tolist(),
+        "inertia": (Rl @ (I1 * (m / vol)) @ Rl.T).tolist(), "link_from_world": link_from_world.tolist(),
     })
     return summary

@@ -278,3 +278,117 @@ def test_cli_refuses_to_overwrite(tmp_path, sq_json):
 def test_help_has_example():
     res = CliRunner().invoke(cli, ["export", "--help"])
     assert res.exit_code == 0 and "shapesil export out/superquadric.json -o object.urdf" in res.output
+
+
+# --- several parts (issue 19) ----------------------------------------------------------------
+
+def _two_boxes():
+    """Two disjoint box-like parts, turned differently, of different sizes."""
+    return np.stack([np.array([0.03, 0.02, 0.01, 0.1, 0.1, 0.3, 0.4, 0.5, 0.0, 0.0, 0.0]),
+                     np.array([0.01, 0.015, 0.02, 0.1, 0.1, -0.7, 1.1, 0.2, 0.1, 0.02, -0.01])])
+
+
+def _two_spheres(R=0.03, d=0.03):
+    return np.stack([[R, R, R, 1.0, 1.0, 0, 0, 0, 0, 0, 0], [R, R, R, 1.0, 1.0, 0, 0, 0, d, 0, 0]]).astype(float)
+
+
+def test_union_moments_of_disjoint_parts_follow_the_parallel_axis_theorem():
+    X = _two_boxes()
+    vol, c, I = ex.union_moments(X)
+    V = np.array([sq.volume_of(x) for x in X])
+    centre = (V[:, None] * X[:, 8:11]).sum(axis=0) / V.sum()
+    expected = np.zeros((3, 3))
+    for x, v in zip(X, V):
+        R = sq.rotation(x)
+        Mx, My, Mz = ex.second_moments(x[0:3], x[3:5])
+        own = R @ np.diag([My + Mz, Mx + Mz, Mx + My]) @ R.T      # about its own centre, unit density
+        dv = x[8:11] - centre
+        expected += own + v * (dv @ dv * np.eye(3) - np.outer(dv, dv))   # Steiner
+    assert vol == pytest.approx(V.sum(), rel=1e-12)
+    np.testing.assert_allclose(c, centre, atol=1e-12)
+    np.testing.assert_allclose(I, expected, rtol=1e-9, atol=1e-18)
+
+
+def test_union_moments_of_overlapping_spheres_count_the_lens_once():
+    R, d = 0.03, 0.03
+    X = _two_spheres(R, d)
+    vol, c, I = ex.union_moments(X)
+    lens = np.pi * (4 * R + d) * (2 * R - d) ** 2 / 12
+    assert vol == pytest.approx(2 * 4 / 3 * np.pi * R ** 3 - lens, rel=0.003)
+    np.testing.assert_allclose(c, [d / 2, 0, 0], atol=2e-4)
+    mesh = trimesh.boolean.union([trimesh.Trimesh(*sq.mesh(x, resolution=128)) for x in X], engine="manifold")
+    mesh.density = 1.0                                   # an independent oracle: the mesh's own integrals
+    assert np.abs(mesh.moment_inertia - I).max() < 0.02 * np.abs(I).max()
+
+
+def _parts_json(tmp_path, X, units="m"):
+    path = tmp_path / "superquadric.json"
+    write_json(path, superquadric_document(X, units=units))
+    return path
+
+
+@pytest.mark.parametrize("ext", [".stl", ".obj", ".glb", ".ply"])
+def test_cli_mesh_of_several_parts_is_one_watertight_union(tmp_path, ext):
+    X = np.concatenate([_two_spheres(), _two_boxes() + np.array([0] * 8 + [0.0, 0.1, 0.0])])
+    src = _parts_json(tmp_path, X)
+    out = tmp_path / f"thing{ext}"
+    res = CliRunner().invoke(cli, ["export", str(src), "-o", str(out), "--json"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)
+    assert summary["parts"] == 4
+    mesh = trimesh.load(str(out), force="mesh")
+    mesh.merge_vertices()
+    assert mesh.is_watertight and mesh.body_count == 3   # the two spheres overlap: one body
+    assert mesh.volume == pytest.approx(sq.union_volume(X), rel=0.01)
+
+
+def test_cli_urdf_of_several_parts(tmp_path):
+    X = _two_boxes()
+    src = _parts_json(tmp_path, X)
+    out = tmp_path / "thing.urdf"
+    res = CliRunner().invoke(cli, ["export", str(src), "-o", str(out), "--mass", "0.5"])
+    assert res.exit_code == 0, res.output
+    parts = [tmp_path / "thing_part0.stl", tmp_path / "thing_part1.stl"]
+    assert res.stdout.split() == [str(out), str(tmp_path / "thing_mesh.stl"), *map(str, parts)]
+    root = ET.parse(out).getroot()
+    (link,) = root.findall("link")
+    visuals, collisions = link.findall("visual"), link.findall("collision")
+    assert len(visuals) == 1 and len(collisions) == 2
+    assert visuals[0].find("geometry/mesh").get("filename") == "thing_mesh.stl"
+    assert [c.find("geometry/mesh").get("filename") for c in collisions] == ["thing_part0.stl", "thing_part1.stl"]
+    for p, x in zip(parts, X):   # each collision mesh is its part, closed, where the part is
+        m = trimesh.load(str(p), force="mesh")
+        m.merge_vertices()
+        assert m.is_watertight and m.volume == pytest.approx(sq.volume_of(x), rel=0.01)
+        np.testing.assert_allclose(m.center_mass, x[8:11], atol=1e-5)
+    inertial = link.find("inertial")
+    xyz = np.array([float(v) for v in inertial.find("origin").get("xyz").split()])
+    rpy = np.array([float(v) for v in inertial.find("origin").get("rpy").split()])
+    ie = inertial.find("inertia")
+    assert all(float(ie.get(k)) == 0 for k in ("ixy", "ixz", "iyz"))
+    diag = np.array([float(ie.get(k)) for k in ("ixx", "iyy", "izz")])
+    Rp = urdf_rotation(rpy)
+    I_world = Rp @ np.diag(diag) @ Rp.T
+    vol, c, I1 = ex.union_moments(X)
+    np.testing.assert_allclose(xyz, c, atol=1e-9)
+    np.testing.assert_allclose(I_world, I1 * 0.5 / vol, rtol=1e-6, atol=1e-14)
+    union = trimesh.load(str(tmp_path / "thing_mesh.stl"), force="mesh")
+    union.merge_vertices()
+    assert union.is_watertight
+    union.density = 0.5 / union.volume
+    np.testing.assert_allclose(union.center_mass, xyz, atol=1e-5)
+    assert np.abs(union.moment_inertia - I_world).max() < 0.02 * np.abs(I_world).max()
+
+
+def test_cli_urdf_of_several_parts_in_the_largest_parts_frame(tmp_path):
+    X = _two_boxes()
+    src = _parts_json(tmp_path, X)
+    out = tmp_path / "thing.urdf"
+    res = CliRunner().invoke(cli, ["export", str(src), "-o", str(out), "--frame", "object", "--json"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)
+    assert summary["object_frame"].startswith("parts[0]")
+    part0 = trimesh.load(str(tmp_path / "thing_part0.stl"), force="mesh")
+    lo, hi = part0.bounds                                          # in its own frame: centred, axis-aligned
+    np.testing.assert_allclose(hi, X[0, 0:3], rtol=1e-3)
+    np.testing.assert_allclose(lo, -X[0, 0:3], rtol=1e-3)
