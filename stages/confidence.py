@@ -58,6 +58,8 @@ import math
 
 import numpy as np
 
+from stages.formats.superquadric_file import as_parts
+from stages.geometry import superquadric as sq
 from stages.geometry.rasterize import fill_polygons
 from stages.refine import DEFAULT_POSE_SIGMA, outline_polygon
 
@@ -92,8 +94,12 @@ def view_coverage(poses, centre):
 
 
 def view_overlap(x, mask, camera, world_from_camera, k=512):
-    """(IoU, precision, recall) of the superquadric's projection against a silhouette mask."""
-    proj = fill_polygons([outline_polygon(x, camera, world_from_camera, k)], camera.width, camera.height)
+    """(IoU, precision, recall) of the superquadric's projection against a silhouette mask.
+
+    ``x`` (11,) or several parts (K, 11): the union's projection is the union of the
+    parts' outlines."""
+    proj = fill_polygons([outline_polygon(xk, camera, world_from_camera, k) for xk in as_parts(x)],
+                         camera.width, camera.height)
     inter = np.count_nonzero(proj & mask)
     union = np.count_nonzero(proj | mask)
     return (inter / union if union else 0.0, inter / max(np.count_nonzero(proj), 1),
@@ -157,23 +163,48 @@ def position_spread(x, poses, refine_info=None):
     return float(CENTRE_K * math.sqrt(np.mean(np.square(sig))) * math.sqrt(np.sum(1.0 / a ** 2)))
 
 
+def union_position_spread(X, poses, refine_info=None):
+    """``position_spread`` of the union of the (K, 11) parts: shifting the union by d loses
+    about sum_k (V_k / V) sum_i |d_i| / a_ki of its IoU, so the parts' spreads weighted by
+    their volumes (one part: its own spread)."""
+    X = as_parts(X)
+    if len(X) == 1:
+        return position_spread(X[0], poses, refine_info)
+    w = np.array([sq.volume_of(x) for x in X])
+    return float(sum(wk * position_spread(x, poses, refine_info) for wk, x in zip(w / w.sum(), X)))
+
+
+def union_centre(X):
+    """(3,): the parts' centres weighted by their volumes (one part: its centre); where the
+    views look from, for ``view_coverage``."""
+    X = as_parts(X)
+    if len(X) == 1:
+        return X[0, 8:11]
+    w = np.array([sq.volume_of(x) for x in X])
+    return (w[:, None] * X[:, 8:11]).sum(axis=0) / w.sum()
+
+
 def quality_block(x, masks, views, poses=None, refine_info=None):
-    """The quality block for parameters x (11,) against the views' silhouettes
-    (seen from ``poses``, default the views' own: the refinement's corrected ones)."""
+    """The quality block for parameters x (11,), or several parts (K, 11), against the views'
+    silhouettes (seen from ``poses``, default the views' own: the refinement's corrected ones).
+
+    Several parts: each view's agreement is the union's projection's, the coverage is seen
+    from ``union_centre``, the position spread is ``union_position_spread``; the logistic
+    model is the one-part model (not yet calibrated on several parts)."""
     poses = poses if poses is not None else [v.world_from_camera for v in views]
     iou, prec, rec = {}, {}, {}
     for v, m, T in zip(views, masks, poses):
         iou[v.name], prec[v.name], rec[v.name] = (float(a) for a in view_overlap(x, m, v.camera, T))
     order = sorted(iou, key=iou.get)
     worst = order[0]
-    coverage, weak_dir = view_coverage(poses, x[8:11])
+    coverage, weak_dir = view_coverage(poses, union_centre(x))
     features = {
         "worst_recall": min(rec.values()),
         "second_worst_view_iou": iou[order[1]] if len(order) > 2 else iou[worst],
         "camera_correction_ratio": camera_ratio(refine_info),
         "views": len(views),
         "view_coverage": coverage,
-        "position_spread": position_spread(x, poses, refine_info),
+        "position_spread": union_position_spread(x, poses, refine_info),
     }
     return {
         "view_iou": iou,

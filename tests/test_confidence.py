@@ -175,3 +175,35 @@ def test_thin_objects_get_the_odds_not_a_verdict():
     assert np.mean(iou >= 0.9) >= 0.5  # the scenes are fair: most thin objects are recovered well
     assert 0.45 <= conf.mean() <= 0.62
     assert conf[iou < 0.9].max() <= 0.6
+
+
+def _mug_views():
+    """A mug made of two superquadric parts (a round body, a box-like handle) seen from the
+    35.26-degree triad, its exact silhouettes, and the parts."""
+    from types import SimpleNamespace
+
+    from stages.geometry.camera_model import simple_camera
+    from stages.geometry.solids import SuperquadricSolid, Union
+    from stages.sim.simulate import orthogonal_views, poses_from_scene, render_silhouette
+
+    X = np.array([[0.03, 0.03, 0.04, 0.1, 1.0, 0, 0, 0, 0, 0, 0.04],
+                  [0.014, 0.004, 0.012, 0.1, 0.1, 0, 0, 0, 0.042, 0, 0.04]])
+    camera = simple_camera(320, 240, 50.0)
+    poses = poses_from_scene(orthogonal_views(0.35, focus=[0, 0, 0.04], azimuth0_deg=20.0), "test")
+    solid = Union([SuperquadricSolid(x) for x in X])
+    views = [SimpleNamespace(name=n, camera=camera, world_from_camera=T) for n, T in poses]
+    masks = [render_silhouette(solid, camera, T) for _, T in poses]
+    return X, views, masks
+
+
+def test_quality_block_of_several_parts_is_the_unions_agreement():
+    from stages.confidence import quality_block
+
+    X, views, masks = _mug_views()
+    both = quality_block(X, masks, views)
+    body = quality_block(X[0], masks, views)
+    assert both["worst_view_iou"] > 0.97 and min(both["view_recall"].values()) > 0.97
+    # the body alone misses the handle in the views that see it beside the body
+    assert min(body["view_recall"].values()) < min(both["view_recall"].values()) - 0.02
+    # one part as a stack of one: the very same block
+    assert quality_block(X[:1], masks, views) == body
