@@ -42,6 +42,15 @@ How candidates are made (all analytic on the superquadric):
 5. Ranked by quality (near ties: top-down, through the centre, closing along a
    well-constrained direction, narrower first),
    near-duplicates (origins within 1 cm and axes within 15 deg) dropped.
+
+Several parts (a (K, 11) stack, the object as their union): candidates are made on
+each part as above and must also clear every other part, nominally and in every
+trial (the object perturbed rigidly about the grasped part's centre): the closing
+line between the open fingers (and the fingers' thickness beyond) meets no other
+part, so no grasp closes through the handle into the body, and neither finger nor
+the palm, along its approach corridor, touches another part (the same
+separating-axis test). All parts' grasps are ranked together; each says which
+``part`` it holds.
 """
 
 from __future__ import annotations
@@ -58,7 +67,7 @@ from stages.errors import ShapesilError
 from stages.formats.fileformats import check_output, load_json, rel, resolve, write_json
 from stages.formats.grasps_file import grasps_document, moveit_grasps, write_moveit
 from stages.formats.gripper_file import UNIT_METRES, length_factor, load_gripper
-from stages.formats.superquadric_file import read_superquadric
+from stages.formats.superquadric_file import as_parts, largest_part, read_superquadric_parts
 from stages.geometry import superquadric as sq
 from stages.geometry.plane import parse_plane
 from stages.geometry.poses import invert, make_transform
@@ -486,8 +495,32 @@ def draw_perturbations(unc, samples, seed):
                  np.clip(rng.normal(unc.friction, unc.friction_sd, size=samples), 0.0, None))
 
 
-def trial_success(x, g, plane, cand, draws, opt, units_m, rows=None):
-    """(N, S) bool: which candidates (``rows`` of ``cand``, default all) succeed in which perturbed trial."""
+def blocked_by_part(xj, R, t, opening, g, back, R_j=None, c_j=None, a_j=None):
+    """(M,) bool: another part ``xj`` (11,) is in the way of grasps (R (M, 3, 3), t (M, 3), opening (M,)):
+    it meets the closing line between the open fingers (their thickness included) or touches a finger
+    or the palm along the approach corridor. ``R_j``, ``c_j``, ``a_j`` (M, ...) override its pose and
+    sizes (a perturbed trial)."""
+    M = len(t)
+    e = np.minimum(xj[3:5], E_MAX)
+    R_j = np.broadcast_to(sq.rotation(xj), (M, 3, 3)) if R_j is None else R_j
+    c_j = np.broadcast_to(xj[8:11], (M, 3)) if c_j is None else c_j
+    a_j = np.broadcast_to(xj[0:3], (M, 3)) if a_j is None else a_j
+    p0 = np.einsum("mji,mj->mi", R_j, t - c_j)                 # the grasp origin in the part's frame
+    d = np.einsum("mji,mj->mi", R_j, R[:, :, 1])               # the closing direction there
+    hit, s_lo, s_hi, _, _ = line_intersection(p0, d, a_j, e)
+    reach = opening / 2 + g.finger_thickness
+    on_line = hit & (s_hi >= -reach) & (s_lo <= reach)
+    boxes = np.stack([gripper_boxes(g, o, back) for o in opening])
+    cg = np.einsum("mji,mj->mi", R, c_j - t)
+    Rgl = np.einsum("mji,mjk->mik", R, R_j)                    # grasp_from_part
+    return on_line | ~clear_of_boxes(boxes, cg, Rgl, a_j, e, 0.0)
+
+
+def trial_success(x, g, plane, cand, draws, opt, units_m, rows=None, others=()):
+    """(N, S) bool: which candidates (``rows`` of ``cand``, default all) succeed in which perturbed trial.
+
+    ``others``: the object's other parts ((11,) each), moved with the grasped part (rigidly about its
+    centre) and resized alike; a trial fails when one of them is in the way (``blocked_by_part``)."""
     rows = np.arange(len(cand.t)) if rows is None else np.asarray(rows)
     R_c, t_c, open_c, width_c = cand.R[rows], cand.t[rows], cand.opening[rows], cand.width[rows]
     gt, gR, ot, oR, osz, mu = draws.gt, draws.gR, draws.ot, draws.oR, draws.osz, draws.mu
@@ -520,6 +553,11 @@ def trial_success(x, g, plane, cand, draws, opt, units_m, rows=None):
     if plane is not None:
         low = lowest_corner(g, plane, Rg, tg, opening, np.repeat(width_c, S), back)
         ok &= low >= TABLE_CLEARANCE * units_m
+    for xj in others:
+        R_j = np.broadcast_to(np.einsum("sij,jk->sik", oR, sq.rotation(xj)), (N, S, 3, 3)).reshape(-1, 3, 3)
+        c_j = np.broadcast_to(centre + ot + np.einsum("sij,j->si", oR, xj[8:11] - centre), (N, S, 3)).reshape(-1, 3)
+        a_j = np.broadcast_to(xj[0:3] * osz, (N, S, 3)).reshape(-1, 3)
+        ok &= ~blocked_by_part(xj, Rg, tg, opening, g, back, R_j, c_j, a_j)
     return ok.reshape(N, S)
 
 
@@ -549,12 +587,62 @@ def _near(Ri, ti, Rj, tj, dist):
     return zc >= math.cos(math.radians(15)) and yc >= math.cos(math.radians(15))
 
 
+OTHER_PART = "closing line or gripper meets another part"
+
+
+def _part_candidates(X, k, g, plane, opt, units_m):
+    """make_candidates on part k of the (K, 11) stack, less those another part is in the way of."""
+    cand, rejected, narrowest = make_candidates(X[k], g, plane, opt, units_m)
+    if len(X) == 1:
+        return cand, rejected, narrowest
+    rejected[OTHER_PART] = 0
+    if cand is None:
+        return cand, rejected, narrowest
+    back = opt.approach_distance * units_m
+    blocked = np.zeros(len(cand.t), bool)
+    for j in range(len(X)):
+        if j != k:
+            blocked |= blocked_by_part(X[j], cand.R, cand.t, cand.opening, g, back)
+    rejected[OTHER_PART] = int(blocked.sum())
+    if blocked.all():
+        return None, rejected, narrowest
+    keep = ~blocked
+    cand = Candidates(cand.R[keep], cand.t[keep], cand.width[keep], cand.opening[keep], cand.bite[keep],
+                      cand.depth[keep], cand.normal_angle[keep], cand.contacts[keep], cand.normals[keep], rejected)
+    return cand, rejected, narrowest
+
+
+def _score(x, others, g, plane, cand, unc, opt, units_m, down):
+    """(successes, trials, quality estimate, near-tie preference) of part ``x``'s candidates."""
+    draws = draw_perturbations(unc, opt.samples, opt.seed)
+    first = min(opt.samples, FIRST_SAMPLES)
+    succ = trial_success(x, g, plane, cand, draws.take(slice(0, first)), opt, units_m, others=others).sum(axis=1)
+    tried = np.full(len(succ), first)
+    if opt.samples > first:
+        keep = max(PROMISING, 3 * opt.top)
+        best = np.argsort(-succ, kind="stable")[:keep]
+        more = trial_success(x, g, plane, cand, draws.take(slice(first, None)), opt, units_m, best, others)
+        succ[best] += more.sum(axis=1)
+        tried[best] = opt.samples
+    quality_est = (succ + 0.5) / (tried + 1.0) * unc.trust
+    z = cand.R[:, :, 2]
+    hz = cand.bite - cand.depth
+    # near ties: top-down, through the centre, closing along a well-constrained direction, narrower
+    along = np.abs(cand.R[:, :, 1] @ sq.rotation(x))           # the closing direction on the superquadric's axes
+    size_sd = np.sqrt((along ** 2) @ unc.object_size ** 2)
+    pref = (0.35 * (1 + z @ down) / 2 + 0.25 * (1 - np.abs(cand.depth) / np.maximum(hz, 1e-12))
+            + 0.3 * unc.object_size.min() / size_sd + 0.1 * (1 - cand.width / g.max_opening))
+    return succ, tried, quality_est, pref
+
+
 def plan_grasps(x, gripper, plane=None, quality=None, options=None, units="m"):
-    """Grasps for superquadric ``x`` (11,) with ``gripper`` (in metres), best first.
+    """Grasps for superquadric ``x`` (11,), or the union of parts (K, 11), with ``gripper`` (in
+    metres), best first.
 
     plane : (4,) ``[nx, ny, nz, d]`` (unit normal, object on the +n side) or None;
     quality : the superquadric's quality block (confidence, view coverage) or None.
-    Returns a Plan; every length in it is in ``units`` (the superquadric's).
+    Returns a Plan; every length in it is in ``units`` (the superquadric's). With several
+    parts each grasp names the ``part`` it holds, and clears every other part.
     """
     opt = options or GraspOptions()
     t0 = time.perf_counter()
@@ -563,13 +651,19 @@ def plan_grasps(x, gripper, plane=None, quality=None, options=None, units="m"):
         raise ShapesilError(f"superquadric units {units!r}: the gripper (metres) cannot be converted "
                             f"(known: {', '.join(UNIT_METRES)})")
     g = gripper.in_units(units)
-    x = np.asarray(x, float)
-    if x[3] > 2.0 or x[4] > 2.0:
+    X = as_parts(x)
+    if np.any(X[:, 3:5] > 2.0):
         log.warning("warning: exponents above 2 (a non-convex, pinched superquadric) are planned on as %.2f", E_MAX)
-    unc = uncertainty_for(x, quality, opt, units_m)
-    cand, rejected, narrowest = make_candidates(x, g, plane, opt, units_m)
+    uncs = [uncertainty_for(xk, quality, opt, units_m) for xk in X]
+    unc = uncs[largest_part(X)] if len(X) > 1 else uncs[0]
+    per_part = [_part_candidates(X, k, g, plane, opt, units_m) for k in range(len(X))]
+    rejected = {}
+    for _, rej, _ in per_part:
+        for key, v in rej.items():
+            rejected[key] = rejected.get(key, 0) + v
+    narrowest = min(n for _, _, n in per_part)
     down = -plane[:3] if plane is not None else np.array([0.0, 0.0, -1.0])
-    if cand is None:
+    if all(c is None for c, _, _ in per_part):
         reasons = {k: v for k, v in rejected.items() if v}
         if narrowest > g.max_opening - WIDTH_SLACK * units_m:
             msg = (f"no grasp: the object is too wide for the {g.name} gripper (narrowest antipodal width "
@@ -582,25 +676,20 @@ def plan_grasps(x, gripper, plane=None, quality=None, options=None, units="m"):
             msg = "no grasp: every candidate collides or misses the friction cone (" + \
                   ", ".join(f"{k}: {v}" for k, v in reasons.items()) + ")"
         return Plan([], msg, unc, 0, rejected, time.perf_counter() - t0)
-    # successive halving: every candidate on the first draws, the promising ones on all of them
-    draws = draw_perturbations(unc, opt.samples, opt.seed)
-    first = min(opt.samples, FIRST_SAMPLES)
-    succ = trial_success(x, g, plane, cand, draws.take(slice(0, first)), opt, units_m).sum(axis=1)
-    tried = np.full(len(succ), first)
-    if opt.samples > first:
-        keep = max(PROMISING, 3 * opt.top)
-        best = np.argsort(-succ, kind="stable")[:keep]
-        more = trial_success(x, g, plane, cand, draws.take(slice(first, None)), opt, units_m, best)
-        succ[best] += more.sum(axis=1)
-        tried[best] = opt.samples
-    quality_est = (succ + 0.5) / (tried + 1.0) * unc.trust
-    z = cand.R[:, :, 2]
-    hz = cand.bite - cand.depth
-    # near ties: top-down, through the centre, closing along a well-constrained direction, narrower
-    along = np.abs(cand.R[:, :, 1] @ sq.rotation(x))           # the closing direction on the superquadric's axes
-    size_sd = np.sqrt((along ** 2) @ unc.object_size ** 2)
-    pref = (0.35 * (1 + z @ down) / 2 + 0.25 * (1 - np.abs(cand.depth) / np.maximum(hz, 1e-12))
-            + 0.3 * unc.object_size.min() / size_sd + 0.1 * (1 - cand.width / g.max_opening))
+    # successive halving on each part: every candidate on the first draws, the promising ones on all of them
+    parts, cands, scores = [], [], []
+    for k, (cand, _, _) in enumerate(per_part):
+        if cand is None:
+            continue
+        others = [X[j] for j in range(len(X)) if j != k]
+        scores.append(_score(X[k], others, g, plane, cand, uncs[k], opt, units_m, down))
+        cands.append(cand)
+        parts.append(np.full(len(cand.t), k))
+    cand = cands[0] if len(cands) == 1 else Candidates(
+        *(np.concatenate([getattr(c, f) for c in cands]) for f in
+          ("R", "t", "width", "opening", "bite", "depth", "normal_angle", "contacts", "normals")), rejected)
+    part_of = np.concatenate(parts)
+    succ, tried, quality_est, pref = (np.concatenate([sc[i] for sc in scores]) for i in range(4))
     order = np.lexsort((-pref, -np.round(quality_est, 9)))
     chosen = []
     dist = 0.01 * units_m
@@ -635,6 +724,8 @@ def plan_grasps(x, gripper, plane=None, quality=None, options=None, units="m"):
             "normal_angle_deg": float(cand.normal_angle[i]),
             "trials": {"succeeded": int(succ[i]), "of": int(tried[i])},
         })
+        if len(X) > 1:
+            grasps[-1]["part"] = int(part_of[i])
     best = float(quality_est.max())
     if not grasps:
         msg = f"no grasp at or above --min-quality {opt.min_quality:g} (the best has quality {best:.2f})"
@@ -645,6 +736,8 @@ def plan_grasps(x, gripper, plane=None, quality=None, options=None, units="m"):
     else:
         n_conf = sum(1 for gr in grasps if gr["quality"] >= CONFIDENT)
         msg = f"{len(grasps)} grasp(s), {n_conf} confident; best quality {grasps[0]['quality']:.2f} ({grasps[0]['kind']})"
+    if len(X) > 1 and grasps:
+        msg += f" on the union of {len(X)} parts (part {grasps[0]['part']} best)"
     return Plan(grasps, msg, unc, len(cand.t), rejected, time.perf_counter() - t0)
 
 
@@ -706,7 +799,8 @@ def run_grasp(superquadric, output, options=None, support_plane=None, handeye=No
         raise ShapesilError(f"{moveit}: the MoveIt file must differ from the grasps file")
     for p in outputs:
         check_output(p, overwrite, inputs=[superquadric, handeye, opt.gripper if Path(str(opt.gripper)).suffix else None])
-    x, sq_doc = read_superquadric(superquadric)
+    X, sq_doc = read_superquadric_parts(superquadric)
+    x = X[0] if len(X) == 1 else X
     units = sq_doc.get("units", "m")
     gripper = load_gripper(opt.gripper)
     plane, plane_source = support_plane, "--support-plane"

@@ -530,3 +530,86 @@ def test_objects_no_grasp_can_hold_get_no_confident_grasp(judged_scenes):
         if not r["holdable"]:
             assert all(g["quality"] < 0.5 for g in r["plan"].grasps), (r["condition"], r["name"])
             assert not r["plan"].grasps or "no confident" in r["plan"].message
+
+
+# --- several parts (issue 19) -----------------------------------------------------------------
+
+def _mug(s=0.1, centre=(0.5, 0.0)):
+    """A mug as stages/sim/realistic_suite.py makes it (a cylinder body, a box handle), standing on z = 0:
+    the true union and its two parts as superquadrics."""
+    from stages.formats.solid_file import solid_from_dict
+
+    r, h = 0.3 * s, 0.8 * s
+    c = np.array([centre[0], centre[1], h / 2])
+    hc = c + [r + s * 0.12, 0, 0]
+    truth = solid_from_dict({"type": "union", "parts": [
+        {"type": "cylinder", "radius": r, "height": h, "pose": {"position": c.tolist()}},
+        {"type": "box", "size": [s * 0.28, s * 0.08, h * 0.6], "pose": {"position": hc.tolist()}}]}, "mug")
+    X = np.array([[r, r, h / 2, 0.05, 1.0, 0, 0, 0, *c],
+                  [s * 0.14, s * 0.04, h * 0.3, 0.05, 0.05, 0, 0, 0, *hc]])
+    return truth, X
+
+
+def _hammer(centre=(0.5, 0.1)):
+    """A hammer lying on z = 0: a handle of radius 12 mm, 240 mm along x, a box head across one end."""
+    from stages.formats.solid_file import solid_from_dict
+
+    c = np.array([centre[0], centre[1], 0.015])
+    head = c + [0.105, 0, 0]
+    truth = solid_from_dict({"type": "union", "parts": [
+        {"type": "cylinder", "radius": 0.012, "height": 0.24, "pose": {"position": c.tolist(), "euler_zyz_deg": [0, 90, 0]}},
+        {"type": "box", "size": [0.03, 0.10, 0.03], "pose": {"position": head.tolist()}}]}, "hammer")
+    X = np.array([[0.012, 0.012, 0.12, 0.05, 1.0, 0, np.pi / 2, 0, *c],
+                  [0.015, 0.05, 0.015, 0.05, 0.05, 0, 0, 0, *head]])
+    return truth, X
+
+
+def test_mug_grasps_clear_the_handle_and_hold_the_true_mug():
+    truth, X = _mug()
+    obj = true_object(truth, TABLE)
+    plan = G.plan_grasps(X, PANDA, TABLE, CONFIDENT)
+    assert len(plan.grasps) == 10 and plan.rejected[G.OTHER_PART] > 0
+    assert {gr["part"] for gr in plan.grasps} <= {0, 1}
+    for gr in plan.grasps:
+        # no closing line through the handle into the body: the true union is held as planned
+        assert judge_record(obj, PANDA, gr)["ok"], gr
+        assert not G.blocked_by_part(X[1 - gr["part"]], gr["world_from_grasp"][None, :3, :3],
+                                     gr["world_from_grasp"][None, :3, 3], np.array([gr["opening"]]), PANDA, 0.05)[0]
+    # the body alone (the handle unknown) plans grasps closing along x, through the handle: the judge fails those
+    body_only = G.plan_grasps(X[0], PANDA, TABLE, CONFIDENT)
+    through = [gr for gr in body_only.grasps if abs(gr["closing"][0]) > 0.99]
+    assert through and not any(judge_record(obj, PANDA, gr)["ok"] for gr in through)
+
+
+def test_hammer_gets_grasps_on_its_handle():
+    truth, X = _hammer()
+    obj = true_object(truth, TABLE)
+    plan = G.plan_grasps(X, PANDA, TABLE, CONFIDENT)
+    handle = [gr for gr in plan.grasps if gr["part"] == 0]
+    assert handle and handle[0]["quality"] > 0.7
+    for gr in handle:
+        assert abs(gr["closing"][0]) < 0.1                       # across the handle, not along it
+        assert judge_record(obj, PANDA, gr)["ok"]
+
+
+def test_one_part_plan_is_the_same_as_a_stack_of_one():
+    x = box_x((0.06, 0.04, 0.10))
+    a, b = G.plan_grasps(x, PANDA, TABLE, CONFIDENT), G.plan_grasps(x[None], PANDA, TABLE, CONFIDENT)
+    assert a.rejected == b.rejected and len(a.grasps) == len(b.grasps)
+    for ga, gb in zip(a.grasps, b.grasps):
+        assert "part" not in gb and ga["quality"] == gb["quality"]
+        np.testing.assert_array_equal(ga["world_from_grasp"], gb["world_from_grasp"])
+
+
+def test_cli_grasp_on_several_parts_names_each_grasps_part(tmp_path):
+    from stages.formats.superquadric_file import superquadric_document
+
+    _, X = _mug()
+    sq_path = tmp_path / "superquadric.json"
+    write_json(sq_path, superquadric_document(X, labels=["body", "handle"]))
+    out = tmp_path / "grasps.json"
+    r = CliRunner().invoke(cli, ["grasp", str(sq_path), "-o", str(out), "--support-plane", "0,0,1,0", "--top", "4"])
+    assert r.exit_code == 0, r.output
+    doc = read_json(out, "grasps")
+    assert len(doc["superquadric"]["parts"]) == 2 and doc["superquadric"]["params"] == doc["superquadric"]["parts"][0]
+    assert len(doc["grasps"]) == 4 and all(g["part"] in (0, 1) for g in doc["grasps"])

@@ -73,6 +73,8 @@ def _grasp_entry(gr):
         "normal_angle_deg": round(float(gr["normal_angle_deg"]), 3),
         "trials": gr["trials"],
     }
+    if "part" in gr:
+        out["part"] = int(gr["part"])
     if "flange" in gr:
         out["flange"] = {k: _mat(v) for k, v in gr["flange"].items()}
     return out
@@ -80,11 +82,20 @@ def _grasp_entry(gr):
 
 def grasps_document(plan, gripper, x, units, superquadric=None, plane=None, plane_source=None, options=None,
                     flange=None):
-    """The ``shapesil.grasps/1`` document of a Plan (``stages.grasp.plan_grasps``)."""
+    """The ``shapesil.grasps/1`` document of a Plan (``stages.grasp.plan_grasps``).
+
+    ``x`` (11,) or several parts (K, 11): then ``superquadric.params`` is the largest part's and
+    ``superquadric.parts`` lists every part's (the ``part`` a grasp names indexes it)."""
+    from stages.formats.superquadric_file import as_parts, largest_part
+
+    X = as_parts(x)
+    block = {"file": str(superquadric) if superquadric else None, "params": sq.vector_to_params(X[largest_part(X)])}
+    if len(X) > 1:
+        block["parts"] = [sq.vector_to_params(xk) for xk in X]
     doc = {
         "format": format_string("grasps"),
         "units": units,
-        "superquadric": {"file": str(superquadric) if superquadric else None, "params": sq.vector_to_params(x)},
+        "superquadric": block,
         "gripper": gripper.to_dict(),
         "frame": FRAME,
         "support_plane": None if plane is None else _r(plane),
