@@ -24,6 +24,15 @@ was made from):
   parameters beside the truth's written in the fit's form where a truth exists
   (``stages.evaluate.truth_in_form_of``), the evaluation, the fit diagnostics.
 
+Several parts (a superquadric.json of K > 1 parts): each part's outline is drawn
+in its own colour (``PART_COLOURS``, defined once below; the first part keeps the
+superquadric's picked colour), in the view pictures, their thumbnails and the
+three orthographic views of ``cloud.png``; the legend names the parts (their
+labels where the file has them). The union's outline in a view is the union of
+the parts' projected outlines: its IoU is the union of their masks against the
+silhouette, its outline distances those of the parts' outline points that no
+other part's projection covers. The parameters are tabled per part.
+
 For a batch results folder (``summary.json`` from ``shapesil batch``):
 ``index.html`` with the summary table (sortable by clicking a header; confidence
 and warnings per dataset), a thumbnail per dataset linking to its own page
@@ -45,7 +54,7 @@ import numpy as np
 from stages import grasp_drawing
 from stages.errors import ShapesilError
 from stages.formats.fileformats import atomic_dir, check_output, encode_png, load_json, read_json, read_ply, resolve
-from stages.formats.superquadric_file import read_superquadric
+from stages.formats.superquadric_file import as_parts, read_superquadric_parts
 from stages.geometry import superquadric as sq
 from stages.geometry.poses import apply, invert
 from stages.geometry.rasterize import fill_polygons, fill_triangles
@@ -58,6 +67,9 @@ PALETTE = {                   # BGR: what an outline may be drawn in when its us
     "magenta": (255, 0, 255), "green": (60, 220, 60), "cyan": (255, 220, 0), "yellow": (0, 230, 255),
     "orange": (0, 120, 255), "blue": (255, 90, 30), "white": (255, 255, 255), "black": (0, 0, 0),
 }
+# BGR, one per part of a several-part superquadric (cycled past six), in this order after the first part's
+# (which keeps the picked "superquadric" colour); colours too near the silhouette's are skipped
+PART_COLOURS = ((255, 0, 255), (255, 220, 0), (0, 120, 255), (0, 230, 255), (255, 90, 30), (255, 255, 255))
 MIN_CONTRAST = 60.0           # CIE76 (Lab) difference an outline keeps from 90% of the pixels under it in a view
 MIN_APART = 60.0              # and the two outlines' colours from each other (magenta and blue are 62 apart)
 VIEW_WIDTH = 600              # view pictures' width, pixels (two side by side on a 1280-pixel screen)
@@ -165,6 +177,40 @@ def view_agreement(x, view, silhouette, resolution=128):
         "outline_p95_px": float(np.percentile(d, 95)) if len(d) else None,
         "outline_max_px": float(d.max()) if len(d) else None,
     }, polys
+
+
+def parts_view_outline(X, view, silhouette, resolution=128):
+    """``view_outline`` of the union of parts (K, 11): (outline polygons in image pixels, the
+    part of each polygon, agreement dict; empty without a silhouette). The union's IoU is that
+    of the union of the parts' projections; its outline distances are measured at the parts'
+    outline points no other part's projection covers (the union's boundary)."""
+    X = as_parts(X)
+    if len(X) == 1:
+        polys, agr = view_outline(X[0], view, silhouette, resolution)
+        return polys, [0] * len(polys), agr
+    projs = [_project(x, view.camera, view.world_from_camera, resolution) for x in X]
+    polys = [p for ps, _ in projs for p in ps]
+    part_of = [k for k, (ps, _) in enumerate(projs) for _ in ps]
+    if silhouette is None:
+        return polys, part_of, {}
+    mask = np.logical_or.reduce([m for _, m in projs])
+    h, w = mask.shape
+    boundary = []
+    for k, (ps, _) in enumerate(projs):
+        others = np.logical_or.reduce([m for j, (_, m) in enumerate(projs) if j != k])
+        for p in ps:
+            ix, iy = np.round(p[:, 0]).astype(int), np.round(p[:, 1]).astype(int)
+            seen = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+            covered = np.zeros(len(p), bool)
+            covered[seen] = others[iy[seen], ix[seen]]
+            boundary.append(p[~covered])
+    inter, union = int((mask & silhouette).sum()), int((mask | silhouette).sum())
+    d = boundary_distances(boundary, silhouette)
+    agr = {"iou": inter / union if union else 0.0,
+           "outline_mean_px": float(d.mean()) if len(d) else None,
+           "outline_p95_px": float(np.percentile(d, 95)) if len(d) else None,
+           "outline_max_px": float(d.max()) if len(d) else None}
+    return polys, part_of, agr
 
 
 # --- pictures: one view ------------------------------------------------------------------
@@ -318,6 +364,26 @@ def pick_colours(sq_pixels, sil_pixels):
     return {"superquadric": tuple(a), "silhouette": tuple(b)}
 
 
+def part_colours(count, colours):
+    """``count`` BGR colours, one per part: the picked superquadric colour first, then
+    ``PART_COLOURS`` in order, leaving out those too near the silhouette's or a repeat."""
+    first = tuple(colours["superquadric"])
+    sil = colours.get("silhouette")
+    rest = [tuple(c) for c in PART_COLOURS if tuple(c) != first and (sil is None or _apart(c, sil))]
+    rest = rest or [tuple(c) for c in PART_COLOURS if tuple(c) != first]
+    return [first] + [rest[(k - 1) % len(rest)] for k in range(1, count)]
+
+
+def part_names(doc, count):
+    """Legend names of a superquadric.json's parts: "part k" (its label where it has one)."""
+    parts = doc.get("parts") or [] if isinstance(doc, dict) else []
+    names = []
+    for k in range(count):
+        label = parts[k].get("label") if k < len(parts) and isinstance(parts[k], dict) else None
+        names.append(f"part {k}" + (f" ({label})" if label else ""))
+    return names
+
+
 def _polylines(img, polygons, color, thickness):
     import cv2
 
@@ -402,6 +468,8 @@ class ViewScene:
     sq: list                   # superquadric outline polygons, picture pixels
     sil: list                  # silhouette outline polygons (through its boundary pixels' centres), picture pixels
     mask: np.ndarray | None    # (height, width) bool: the silhouette resampled to the picture's image part
+    sq_part: list | None = None    # several parts: the part of each ``sq`` polygon
+    part_names: list | None = None  # several parts: their legend names
 
     def under_lines(self):
         """{"superquadric": (N, 3), "silhouette": (N, 3)}: the pixels each outline covers."""
@@ -424,10 +492,11 @@ def _edge_band(mask, radius):
     return (cv2.dilate(m, k) > 0) & ~(cv2.erode(m, k, borderType=cv2.BORDER_REPLICATE) > 0)
 
 
-def view_scene(image, silhouette, sq_polygons, width=VIEW_WIDTH):
+def view_scene(image, silhouette, sq_polygons, width=VIEW_WIDTH, sq_part=None, part_names=None):
     """The close-up of a view (``view_window``) and its outlines, ready to draw.
     ``image`` (H, W, 3) BGR or None (then the silhouette on grey); ``silhouette``
-    (H, W) bool or None; ``sq_polygons`` [(M, 2)] in image pixels."""
+    (H, W) bool or None; ``sq_polygons`` [(M, 2)] in image pixels; for several parts
+    ``sq_part`` the part of each polygon and ``part_names`` the parts' legend names."""
     shape = image.shape if image is not None else silhouette.shape
     sil_polys = _mask_outlines(silhouette) if silhouette is not None else []
     window = view_window(shape, list(sq_polygons) + sil_polys, silhouette, width)
@@ -441,8 +510,10 @@ def view_scene(image, silhouette, sq_polygons, width=VIEW_WIDTH):
     mask = None
     if silhouette is not None:
         mask = _window_image(np.repeat(silhouette[:, :, None].astype(np.uint8), 3, axis=2), window, nearest=True)[:, :, 0] > 0
+    several = part_names is not None and len(part_names) > 1
     return ViewScene(frame, pic, window, [window.to_picture(p) for p in sq_polygons],
-                     [window.to_picture(p) for p in sil_polys], mask)
+                     [window.to_picture(p) for p in sil_polys], mask,
+                     list(sq_part) if several else None, list(part_names) if several else None)
 
 
 def outline_colours(scenes):
@@ -469,10 +540,16 @@ def draw_view(scene, label=None, info=None, colours=None, overlays=()):
     t = line_width(window.width)
     if scene.mask is not None:
         pic[window.band:][_edge_band(scene.mask, t + 1)] = colours["silhouette"]
-    _polylines(pic, scene.sq, colours["superquadric"], t)
     items = [(label, None)] if label else []
     items += [("silhouette", colours["silhouette"])] if scene.mask is not None else []
-    items += [("superquadric", colours["superquadric"])]
+    if scene.part_names:  # several parts: each in its own colour
+        pcs = part_colours(len(scene.part_names), colours)
+        for poly, k in zip(scene.sq, scene.sq_part):
+            _polylines(pic, [poly], pcs[k], t)
+        items += list(zip(scene.part_names, pcs))
+    else:
+        _polylines(pic, scene.sq, colours["superquadric"], t)
+        items += [("superquadric", colours["superquadric"])]
     for polys, colour, text in overlays:
         _polylines(pic, [window.to_picture(p) for p in polys], colour, t)
         items.append((text, tuple(colour)))
@@ -494,8 +571,15 @@ def _ortho_outline(x, axes, resolution=96):
     return np.vstack([hull, hull[:1]])
 
 
-def cloud_figure_png(points, x, units="m", truth_x=None, seed=0, paint=None):
+def _hex(bgr):
+    return "#%02x%02x%02x" % (bgr[2], bgr[1], bgr[0])
+
+
+def cloud_figure_png(points, x, units="m", truth_x=None, seed=0, paint=None, part_names=None):
     """PNG bytes: the cloud and the superquadric in three orthographic views.
+
+    ``x`` (11,) or several parts (K, 11): then each part's outline in its own colour
+    (``part_colours``), named by ``part_names`` in the legend.
 
     The figure is CLOUD_FIGSIZE at CLOUD_DPI (1200 x 420 pixels). A cloud of more
     than MAX_CLOUD_POINTS is subsampled (seeded) for drawing.
@@ -508,22 +592,36 @@ def cloud_figure_png(points, x, units="m", truth_x=None, seed=0, paint=None):
         pts = pts[np.random.default_rng(seed).choice(len(pts), MAX_CLOUD_POINTS, replace=False)]
     fig = Figure(figsize=CLOUD_FIGSIZE, dpi=CLOUD_DPI)
     FigureCanvasAgg(fig)
-    names = "xyz"
+    X = as_parts(x)
+    several = len(X) > 1
+    if several:
+        pcs = [_hex(c) for c in part_colours(len(X), {"superquadric": SQ_COLOR, "silhouette": SIL_COLOR})]
+        names = part_names or [f"part {k}" for k in range(len(X))]
+    else:
+        x = X[0]
+    axis_names = "xyz"
     for k, axes in enumerate(((0, 1), (0, 2), (1, 2))):
         ax = fig.add_subplot(1, 3, k + 1)
         ax.scatter(pts[:, axes[0]], pts[:, axes[1]], s=1.5, c="#1f77b4", alpha=0.5, linewidths=0, label="cloud")
-        o = _ortho_outline(x, list(axes))
-        ax.plot(o[:, 0], o[:, 1], color="#d6009f", lw=1.5, label="superquadric")
+        if several:
+            for xk, ck, nk in zip(X, pcs, names):
+                o = _ortho_outline(xk, list(axes))
+                ax.plot(o[:, 0], o[:, 1], color=ck, lw=1.5, label=nk)
+                ax.plot([xk[8 + axes[0]]], [xk[8 + axes[1]]], "+", color=ck, ms=8)
+        else:
+            o = _ortho_outline(x, list(axes))
+            ax.plot(o[:, 0], o[:, 1], color="#d6009f", lw=1.5, label="superquadric")
         if truth_x is not None:
             t = _ortho_outline(truth_x, list(axes))
             ax.plot(t[:, 0], t[:, 1], color="#2ca02c", lw=1.0, ls="--", label="truth")
-        ax.plot([x[8 + axes[0]]], [x[8 + axes[1]]], "+", color="#d6009f", ms=8)
+        if not several:
+            ax.plot([x[8 + axes[0]]], [x[8 + axes[1]]], "+", color="#d6009f", ms=8)
         if paint is not None:  # extra drawing (the grasps: stages.grasp_drawing)
             paint(ax, axes)
         ax.set_aspect("equal", adjustable="datalim")
-        ax.set_xlabel(f"{names[axes[0]]} ({units})")
-        ax.set_ylabel(f"{names[axes[1]]} ({units})")
-        ax.set_title(f"{names[axes[0]]}-{names[axes[1]]}")
+        ax.set_xlabel(f"{axis_names[axes[0]]} ({units})")
+        ax.set_ylabel(f"{axis_names[axes[1]]} ({units})")
+        ax.set_title(f"{axis_names[axes[0]]}-{axis_names[axes[1]]}")
         ax.grid(True, lw=0.3)
         if k == 0:
             ax.legend(loc="upper right", fontsize=7, markerscale=4)
@@ -582,15 +680,22 @@ def histograms_png(columns, title="error metrics"):
     return buf.getvalue()
 
 
-def thumbnail(scene_image, silhouette, sq_polygons, colours, width=THUMB_WIDTH):
+def thumbnail(scene_image, silhouette, sq_polygons, colours, width=THUMB_WIDTH, sq_part=None, part_names=None):
     """(h, width, 3) BGR: a view's close-up drawn at thumbnail size (the outlines at
-    that size's line width, so they stay crisp), without band or inset."""
-    scene = view_scene(scene_image, silhouette, sq_polygons, width)
+    that size's line width, so they stay crisp), without band or inset; several parts
+    (``sq_part``, ``part_names`` as ``view_scene`` takes them) each in its colour."""
+    scene = view_scene(scene_image, silhouette, sq_polygons, width, sq_part, part_names)
     pic = scene.picture[scene.window.band:].copy()
     t = line_width(width)
     if scene.mask is not None:
         pic[_edge_band(scene.mask, t + 1)] = colours["silhouette"]
-    _polylines(pic, [p - np.array([0.0, scene.window.band]) for p in scene.sq], colours["superquadric"], t)
+    polys = [p - np.array([0.0, scene.window.band]) for p in scene.sq]
+    if scene.part_names:
+        pcs = part_colours(len(scene.part_names), colours)
+        for poly, k in zip(polys, scene.sq_part):
+            _polylines(pic, [poly], pcs[k], t)
+    else:
+        _polylines(pic, polys, colours["superquadric"], t)
     return pic
 
 
@@ -849,6 +954,21 @@ def _views_html(view_rows):
     return "".join(out)
 
 
+def _parts_parameters_html(X, names, union_volume, truth_volume):
+    """Several parts: each part's fitted parameters in a column, the union's volume (and the truth's)."""
+    head = ["parameter"] + list(names)
+    body = ["<h2>Parameters</h2><table><tr>" + "".join(f"<th>{_e(h)}</th>" for h in head) + "</tr>"]
+    for i, name in enumerate(sq.PARAM_NAMES):
+        body.append(f'<tr><th class="l">{name}</th>' + "".join(f"<td>{_fmt(x[i])}</td>" for x in X) + "</tr>")
+    body.append('<tr><th class="l">volume</th>' + "".join(f"<td>{_fmt(sq.volume_of(x))}</td>" for x in X) + "</tr>")
+    body.append("</table>")
+    body.append(_kv_table([("volume of the union", union_volume)]
+                          + ([("volume of the truth", truth_volume)] if truth_volume is not None else [])))
+    body.append(f'<p class="muted">The object as the union of {len(X)} superquadric parts; parameter errors '
+                "against the truth are per matched part in the evaluation (n/a for the union as a whole).</p>")
+    return "\n".join(body)
+
+
 def _parameters_html(x, truth_x, truth_volume):
     """Fitted parameters beside the truth written in the fit's form, and the difference."""
     p = sq.vector_to_params(x)
@@ -882,6 +1002,9 @@ def _evaluation_html(evaluation):
     modulo), then every value it holds, folded."""
     params = evaluation.get("parameters") or {}
     rows = [(label, evaluation.get(k)) for k, label in EVALUATION_HEADLINE]
+    if evaluation.get("parts", 1) != 1 or evaluation.get("truth_parts", 1) != 1:
+        rows.append(("parts (found, in the truth)", f"{evaluation.get('parts')}, {evaluation.get('truth_parts')}"))
+        rows.append(("parameter errors", evaluation.get("parameters_note")))
     if params:
         rows.append(("rotation error, degrees", params.get("rotation_error_deg")))
         rows.append(("rotation error is", params.get("rotation_symmetry", "modulo the axis sign flips")))
@@ -891,9 +1014,10 @@ def _evaluation_html(evaluation):
 
 
 def run_page_html(title, x, units, fit, quality, truth_x, truth_volume, evaluation, view_rows, cloud_png, notes,
-                  sources, extra_html=""):
+                  sources, extra_html="", part_labels=None):
     """The run's page. ``view_rows``: (view name, agreement dict, PNG path, colours); ``extra_html``
-    a section of other drawings (the grasps)."""
+    a section of other drawings (the grasps). ``x`` (11,) or several parts (K, 11), named by
+    ``part_labels``."""
     warnings = list(fit.get("warnings") or []) if fit else []
     body = [f"<h1>{_e(title)}</h1>", f'<p class="muted">units: {_e(units)}; angles in radians; '
             f"world_from_sq = Rz(phi) Ry(theta) Rz(psi), centre (px, py, pz)</p>"]
@@ -901,7 +1025,12 @@ def run_page_html(title, x, units, fit, quality, truth_x, truth_volume, evaluati
     body.append(_quality_html(quality, warnings, view_rows))
     if view_rows:
         body.append(_views_html(view_rows))
-    body.append(_parameters_html(x, truth_x, truth_volume))
+    X = as_parts(x)
+    if len(X) > 1:
+        body.append(_parts_parameters_html(X, part_labels or [f"part {k}" for k in range(len(X))],
+                                           sq.union_volume(X), truth_volume))
+    else:
+        body.append(_parameters_html(X[0], truth_x, truth_volume))
     if evaluation:
         body.append(_evaluation_html(evaluation))
     if cloud_png:
@@ -937,11 +1066,13 @@ def build_run_report(inputs, out_dir, title=None, resolution=128):
     from stages.formats.viewset import read_views
 
     out_dir = Path(out_dir)
-    x, doc = read_superquadric(inputs.superquadric)
+    X, doc = read_superquadric_parts(inputs.superquadric)
+    x = X[0] if len(X) == 1 else X
+    names = part_names(doc, len(X)) if len(X) > 1 else None
     units = doc.get("units", "m")
     fit = doc.get("fit") or {}
     truth_eq, truth_volume = truth_params(inputs.truth) if inputs.truth is not None else (None, None)
-    truth_x = truth_in_form_of(x, truth_eq) if truth_eq is not None else None
+    truth_x = truth_in_form_of(x, truth_eq) if truth_eq is not None and len(X) == 1 else None
     evaluation = evaluation_for(inputs)
     grasps = grasp_drawing.grasps_for_run(inputs.run_dir, inputs.notes)  # RUN_DIR/grasps.json, if any
     files, view_rows, pictures = [], [], {}
@@ -956,11 +1087,12 @@ def build_run_report(inputs, out_dir, title=None, resolution=128):
                 inputs.notes.append(f"view {v.name!r} has neither image nor silhouette: left out")
                 continue
             try:
-                polys, agr = view_outline(x, v, sil, resolution)
+                polys, part_of, agr = parts_view_outline(X, v, sil, resolution)
             except ShapesilError as exc:
                 inputs.notes.append(f"view {v.name!r}: {exc}")
                 continue
-            drawn.append((v, view_scene(img, sil, polys), agr, (img, sil, polys)))
+            drawn.append((v, view_scene(img, sil, polys, sq_part=part_of, part_names=names), agr,
+                          (img, sil, polys, part_of)))
         colours = outline_colours([scene for _, scene, _, _ in drawn]) if drawn else None
         for v, scene, agr, inputs_of_view in drawn:
             info = f"IoU {agr['iou']:.3f}" if agr.get("iou") is not None else None
@@ -973,12 +1105,14 @@ def build_run_report(inputs, out_dir, title=None, resolution=128):
             view_rows.append((v.name, agr, name, pic.colours))
             pictures[v.name] = {"window": pic.window, "colours": pic.colours}
             if overlay is None:
-                overlay = thumbnail(*inputs_of_view, colours)
+                img_, sil_, polys_, part_of_ = inputs_of_view
+                overlay = thumbnail(img_, sil_, polys_, colours, sq_part=part_of_, part_names=names)
     cloud_png = None
     if inputs.cloud is not None:
         pts, _ = read_ply(inputs.cloud)
         (out_dir / "cloud.png").write_bytes(cloud_figure_png(pts, x, units, truth_eq,
-                                                             paint=grasp_drawing.axes_painter(grasps)))
+                                                             paint=grasp_drawing.axes_painter(grasps),
+                                                             part_names=names))
         files.append(out_dir / "cloud.png")
         cloud_png = "cloud.png"
     sources = [("superquadric", str(inputs.superquadric.resolve())),
@@ -987,7 +1121,7 @@ def build_run_report(inputs, out_dir, title=None, resolution=128):
                ("truth", str(Path(inputs.truth).resolve()) if inputs.truth else None)]
     page = run_page_html(title or inputs.run_dir.resolve().name, x, units, fit, doc.get("quality"), truth_x,
                          truth_volume, evaluation, view_rows, cloud_png, inputs.notes, sources,
-                         grasp_drawing.html_section(grasps))
+                         grasp_drawing.html_section(grasps), names)
     (out_dir / "index.html").write_text(page, encoding="utf-8")
     files.append(out_dir / "index.html")
     return {"files": files, "views": {n: a for n, a, _, _ in view_rows}, "pictures": pictures,
@@ -1036,7 +1170,9 @@ def batch_index_html(summary, entries, hist_png, title):
         body.append(f'<h2>Error metrics</h2><img src="{_e(hist_png)}" alt="histograms">')
     metrics = [m for m in METRIC_COLUMNS if any((e["row"].get("evaluation") or {}).get(m) is not None for e in entries)]
     params = list(sq.PARAM_NAMES)
-    head = ["", "dataset", "status", "confidence", "warnings"] + metrics + ["volume"] + params + ["time s", "message"]
+    # parts: how many superquadrics the object was described by (the params columns are the largest part's)
+    head = (["", "dataset", "status", "confidence", "warnings", "parts"] + metrics + ["volume"] + params
+            + ["time s", "message"])
     body.append('<h2>Datasets</h2><p class="muted">Click a header to sort. Failures first. Confidence: 1 when every '
                 "view's silhouette is matched to IoU 0.97 or better by views that span 3D, 0 when some view "
                 "disagrees at 0.85 or worse; hover over a warnings count to read them.</p>")
@@ -1061,6 +1197,7 @@ def batch_index_html(summary, entries, hist_png, title):
                      + (f'<span class="conf {_confidence_class(conf)}">{conf:.2f}</span>' if conf is not None else _fmt(None))
                      + "</td>")
         cells.append(f'<td title="{_e(chr(10).join(warns))}">{len(warns) if status != "failed" else _fmt(None)}</td>')
+        cells.append(f"<td>{_fmt(r.get('parts'))}</td>")
         cells += [f'<td data-v="{_e(ev.get(m, ""))}">{_fmt(ev.get(m))}</td>' for m in metrics]
         cells += [f"<td>{_fmt(r.get('volume'))}</td>"] + [f"<td>{_fmt(pr.get(k))}</td>" for k in params]
         cells += [f"<td>{_fmt(total)}</td>", f'<td class="err">{msg}</td>']

@@ -265,3 +265,36 @@ def test_batch_segments_images_only_capture_and_report_finds_its_views(root, tmp
     res = CliRunner().invoke(cli, ["report", str(out), "-o", str(tmp_path / "page"), "-q"])
     assert res.exit_code == 0, res.output
     assert len(list((tmp_path / "page" / "views").glob("*.png"))) == 3
+
+
+def test_rows_aggregates_and_index_of_multi_part_results():
+    """Issue 19: a dataset described by several parts: its row counts them (params: the largest
+    part's), the aggregates and the CSV take it, and the HTML index shows a parts column."""
+    import numpy as np
+
+    from stages.evaluate import evaluate_params
+    from stages.formats.superquadric_file import superquadric_document
+    from stages.geometry.solids import SuperquadricSolid, Union
+    from stages.report import batch_index_html
+
+    X = np.array([[0.03, 0.03, 0.04, 0.1, 1.0, 0, 0, 0, 0, 0, 0.04],
+                  [0.014, 0.004, 0.012, 0.1, 0.1, 0, 0, 0, 0.042, 0, 0.04]])
+    doc = superquadric_document(X, fit={"warnings": []}, quality={"mean_view_iou": 0.98})
+    evaluation = evaluate_params(X, Union([SuperquadricSolid(x) for x in X]), 100_000)
+    assert evaluation["parameters"] is None
+    rows = [bt._rowify("mug", "ok", "mug", "mug/views.json", None, doc, evaluation, {"total": 1.0}),
+            bt._rowify("box", "ok", "box", "box/views.json", None, superquadric_document(X[0]),
+                       evaluate_params(X[0], SuperquadricSolid(X[0]), 100_000), {"total": 1.0})]
+    assert rows[0]["parts"] == 2 and rows[1]["parts"] == 1
+    assert rows[0]["params"]["a1"] == X[0, 0]                     # the largest part's
+    assert rows[0]["evaluation"]["rotation_error_deg"] is None and rows[1]["evaluation"]["rotation_error_deg"] is not None
+    agg = bt.aggregate({"iou": [r["evaluation"]["iou"] for r in rows],
+                        "rotation_error_deg": [r["evaluation"]["rotation_error_deg"] for r in rows]})
+    assert agg["iou"]["n"] == 2 and agg["rotation_error_deg"]["n"] == 1
+    line = next(csv.reader([bt._csv_line(rows[0])]))
+    assert line[bt.CSV_COLUMNS.index("parts")] == "2"
+    page = batch_index_html({"counts": {"ok": 2}, "aggregate": agg}, [{"row": r} for r in rows], None, "t")
+    head = page[page.index("<thead>"):page.index("</thead>")]
+    assert "<th>parts</th>" in head
+    cells = [row.split("</td>") for row in page.split("<tr")[1:] if "mug" in row][0]
+    assert cells[5].endswith(">2")                                   # the parts column, after warnings

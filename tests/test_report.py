@@ -558,3 +558,46 @@ def test_batch_pages_in_chromium(segmented_batch, tmp_path):
     scroll_width, shot = browse(root / "report" / "datasets" / "cyl" / "index.html", screenshot=tmp_path / "cyl.png")
     assert scroll_width <= 1280 and np.all(shot[:, -16:] == 255)
     assert colour_pixels(shot, rp.SQ_COLOR) > 500 and colour_pixels(shot, rp.SIL_COLOR) > 500
+
+
+# --- several parts (issue 19) -----------------------------------------------------------------
+
+MUG_PARTS = np.array([[0.3, 0.3, 0.4, 0.1, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                      [0.14, 0.04, 0.12, 0.1, 0.1, 0.0, 0.0, 0.0, 0.42, 0.0, 0.0]])
+
+
+def test_several_parts_each_in_its_colour_on_the_unions_outline(tmp_path):
+    obj = {"type": "union", "parts": [{"type": "superquadric", "params": sq.vector_to_params(x)} for x in MUG_PARTS]}
+    views = make_capture(tmp_path / "capture", dist=None, obj=obj, views=orthogonal_views(3.0, azimuth0_deg=20.0))
+    (tmp_path / "capture" / "truth.json").unlink()   # (the evaluation is tested in test_evaluate.py)
+    run = tmp_path / "run"
+    run.mkdir()
+    write_json(run / "superquadric.json", superquadric_document(MUG_PARTS, fit={"views": "../capture/views.json"},
+                                                                labels=["body", "handle"]))
+    V = np.concatenate([sq.mesh(x, resolution=40)[0] for x in MUG_PARTS])
+    write_ply(run / "cloud.ply", V)
+    out = tmp_path / "report"
+    res = CliRunner().invoke(cli, ["report", str(run), "-o", str(out)])
+    assert res.exit_code == 0, res.output
+    (tmp_path / "again").mkdir()
+    result = rp.build_run_report(rp.find_run_inputs(run), tmp_path / "again")
+    vs = read_views(views)
+    for v in vs.views:
+        assert result["views"][v.name]["iou"] > 0.97           # the union's projection is the silhouette
+        pic = result["pictures"][v.name]
+        colours = pic["colours"]
+        assert set(colours) >= {"part 0 (body)", "part 1 (handle)"} and "superquadric" not in colours
+        assert colours["part 0 (body)"] != colours["part 1 (handle)"]
+        # the pixels drawn in a part's colour lie on that part's own projected outline
+        for k, key in enumerate(("part 0 (body)", "part 1 (handle)")):
+            own = np.concatenate(rp.projected_outline(MUG_PARTS[k], v.camera, v.world_from_camera))
+            pts = drawn_pixels(tmp_path / "again" / "views" / f"{v.name}.png", pic["window"], colours[key])
+            sil = v.load_silhouette()
+            ys, xs = np.nonzero(sil)
+            near = (pts[:, 0] > xs.min() - 25) & (pts[:, 0] < xs.max() + 25) & (pts[:, 1] > ys.min() - 25) & (pts[:, 1] < ys.max() + 25)
+            assert near.sum() > 50
+            d, _ = cKDTree(own).query(pts[near])
+            assert np.percentile(d, 95) < 1.5
+    page = (out / "index.html").read_text()
+    assert "volume of the union" in page and "part 1 (handle)" in page
+    assert (out / "cloud.png").is_file()
