@@ -64,6 +64,11 @@ from stages.geometry.rasterize import fill_polygons
 from stages.refine import DEFAULT_POSE_SIGMA, outline_polygon
 
 WARN_BELOW = 0.5
+# Several parts: the logistic model is the one-part model, not calibrated on unions. Until it is, a result
+# of several parts gets at most the share of several-part results that reached IoU 0.9 on the confidence
+# suite's "not one superquadric" tuning seeds 0-7 (realistic renders, segment auto, poses off by 0.2 deg):
+# 4 of 8 (the others 0.77-0.87), less a margin, so that it never says "more likely than not" unearned.
+MULTI_PART_CAP = 0.45
 IOU_SHIFT_MARGIN = 0.105   # a shift of 0.105 half-sizes along one axis leaves IoU 0.9
 CENTRE_K = 0.5             # the position error per axis over the cameras' RMS pose sigma (see position_spread)
 NARROW_BELOW = 0.2          # view coverage below which the depth is not observable (views within ~30 deg)
@@ -216,9 +221,14 @@ def quality_block(x, masks, views, poses=None, refine_info=None):
         "view_coverage": coverage,
         "weakest_direction": weak_dir.tolist(),
         "features": features,
-        "confidence": confidence_from(features),
-        "meaning": MEANING,
+        "confidence": confidence_from(features) if len(as_parts(x)) == 1 else min(confidence_from(features),
+                                                                                   MULTI_PART_CAP),
+        "meaning": MEANING if len(as_parts(x)) == 1 else MEANING + MULTI_PART_MEANING,
     }
+
+
+MULTI_PART_MEANING = (f"; several parts: at most {MULTI_PART_CAP} (the share of several-part results that reached "
+                      "IoU 0.9 in simulation, until the model is calibrated on unions)")
 
 
 def quality_warnings(q):

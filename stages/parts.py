@@ -66,16 +66,16 @@ class PartsOptions:
                         "the thesis's model).", flag="--parts", metavar="auto|N")
     max_parts: int = option(6, "Parts: the most parts --parts auto may choose.", flag="--max-parts", min=1, max=12)
     concavity: float = option(0.04, "Parts: the carved cloud is tried as several parts when its points lie deeper "
-                              "than this fraction of its size inside its convex hull.", min=0.0, max=1.0)
+                              "than this fraction of its size inside its convex hull.", min=0.0, max=1.0, prefixed=True)
     voxels: int = option(48, "Parts: voxels along the longest side of the visual hull that is cut into parts.",
-                         min=12, max=256)
+                         min=12, max=256, prefixed=True)
     split_convexity: float = option(0.95, "Parts: a piece of the hull filling at least this fraction of its convex "
-                                    "hull is not cut further.", min=0.0, max=1.0)
+                                    "hull is not cut further.", min=0.0, max=1.0, prefixed=True)
     gain: float = option(0.3, "Parts: more parts are kept only when the silhouettes' disagreement (1 - IoU, mean "
-                         "over views) falls by this fraction of its value ...", min=0.0, max=1.0)
-    gain_abs: float = option(0.01, "Parts: ... and by at least this much.", min=0.0, max=1.0)
+                         "over views) falls by this fraction of its value ...", min=0.0, max=1.0, prefixed=True)
+    gain_abs: float = option(0.01, "Parts: ... and by at least this much.", min=0.0, max=1.0, prefixed=True)
     evaluations: int = option(60, "Parts: evaluations of the joint refinement of each candidate.", min=1,
-                              max=10_000)
+                              max=10_000, prefixed=True)
 
     def count(self):
         """The forced number of parts, or None for auto."""
