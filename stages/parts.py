@@ -116,12 +116,15 @@ def hull_concavity(points):
     scale = float(np.sqrt(((P - c) ** 2).sum(axis=1).mean()))
     if len(P) < 5 or scale <= 0:
         return 0.0
+    # the hull of a seeded subsample is enough (its chords sag by ~0.3 % of the size at 500 points) and
+    # keeps this gate a few per cent of a one-part reconstruction
+    S = P if len(P) <= 500 else P[np.random.default_rng(0).choice(len(P), 500, replace=False)]
     try:
-        hull = ConvexHull(P)
+        hull = ConvexHull(S)
     except QhullError:
         return 0.0
     depth = -(P @ hull.equations[:, :3].T + hull.equations[:, 3]).max(axis=1)
-    return float(np.percentile(depth, 95) / scale)
+    return float(np.percentile(np.maximum(depth, 0.0), 95) / scale)
 
 
 # --- 2. the visual hull and its cuts ---------------------------------------------------------------
