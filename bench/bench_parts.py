@@ -115,6 +115,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 from stages.geometry import superquadric as sq  # noqa: E402
+from stages.parts import PartsOptions  # noqa: E402
 from stages.reconstruct import ReconstructOptions, reconstruct_viewset  # noqa: E402
 from stages.sim import parts_suite as ps  # noqa: E402
 
@@ -210,20 +211,16 @@ def has_parts_option():
 
 
 def options(parts, max_parts=None, support_plane=None):
-    """ReconstructOptions with ``parts``/``max_parts`` where this checkout's reconstruct has them."""
-    opt = ReconstructOptions(support_plane=support_plane)
-    names = {f.name for f in dataclasses.fields(opt)}
-    if "parts" in names:
-        opt.parts = parts
-    if max_parts is not None and "max_parts" in names:
-        opt.max_parts = max_parts
-    return opt
+    """ReconstructOptions with ``--parts`` and ``--max-parts``."""
+    po = PartsOptions(parts=str(parts))
+    if max_parts is not None:
+        po = dataclasses.replace(po, max_parts=int(max_parts))
+    return ReconstructOptions(support_plane=support_plane, parts=po)
 
 
 def parts_of(result):
     """(K, 11): the result's parts (one part where reconstruct does not give them)."""
-    return np.atleast_2d(getattr(result, "parts", None) if getattr(result, "parts", None) is not None
-                         else result.params[None])
+    return np.atleast_2d(result.parts)
 
 
 # --- one scene --------------------------------------------------------------------------------------
