@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 
 import click
 
@@ -12,7 +11,7 @@ from stages.fit_surface import SurfaceFitOptions
 from stages.reconstruct import ReconstructOptions, run_fit
 from stages.refine import RefineOptions
 
-from .options import message_printer, output_option, overwrite_option, shapesil_command, support_plane_option
+from .options import Numbers, message_printer, output_option, overwrite_option, shapesil_command, support_plane_option
 
 
 def print_result(doc):
@@ -21,23 +20,13 @@ def print_result(doc):
 
 
 def _viewpoints(ctx, param, values):
-    out = []
-    for v in values or ():
-        parts = [p for p in v.replace(" ", "").split(",") if p != ""]
-        try:
-            xyz = [float(p) for p in parts]
-        except ValueError:
-            raise click.BadParameter(f"expected X,Y,Z (three numbers), got {v!r}") from None
-        if len(xyz) != 3 or not all(math.isfinite(c) for c in xyz):
-            raise click.BadParameter(f"expected X,Y,Z (three finite numbers), got {v!r}")
-        out.append(xyz)
-    return out or None
+    return [list(v) for v in values] or None
 
 
 @shapesil_command("fit", stages=(FitOptions, SurfaceFitOptions, RefineOptions))
 @click.argument("cloud", type=click.Path())
 @output_option("superquadric.json to write.")
-@click.option("--viewpoint", "viewpoints", multiple=True, metavar="X,Y,Z", callback=_viewpoints,
+@click.option("--viewpoint", "viewpoints", multiple=True, type=Numbers(3, "X,Y,Z"), callback=_viewpoints,
               help="A sensor's origin (the cloud's frame and units; repeatable): the space between it and the "
                    "points is free. Replaces the PLY's 'shapesil viewpoint X Y Z' comments. Surface fit only.")
 @support_plane_option("The plane the object stands on (the cloud's frame): n.x + d = 0, the object on the +n "

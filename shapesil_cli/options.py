@@ -62,13 +62,47 @@ def jobs_option(help_text="Worker processes"):
                         help=f"{help_text} [default: the number of cores].")
 
 
+class Numbers(click.ParamType):
+    """A fixed number of finite numbers: "a,b,c" on the command line, a TOML array in a config file.
+
+    Converts to a tuple of floats, so ``--print-config`` writes a TOML array that
+    ``--config`` reads back (the config schema takes an array or the flag's text).
+    """
+
+    name = "numbers"
+
+    def __init__(self, count, metavar):
+        self.count = count
+        self.metavar_text = metavar
+
+    def get_metavar(self, param, *args, **kwargs):
+        return self.metavar_text
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, tuple) and len(value) == self.count and all(type(v) is float for v in value):
+            return value
+        if isinstance(value, str):
+            parts = [p for p in value.replace(" ", "").split(",") if p != ""]
+        elif isinstance(value, (list, tuple)) or hasattr(value, "tolist"):
+            parts = list(value.tolist() if hasattr(value, "tolist") else value)
+        else:
+            self.fail(f"expected {self.metavar_text} ({self.count} numbers), got {value!r}", param, ctx)
+        try:
+            out = tuple(float(p) for p in parts if not isinstance(p, bool))
+        except (TypeError, ValueError):
+            self.fail(f"expected {self.metavar_text} ({self.count} numbers), got {value!r}", param, ctx)
+        if len(out) != self.count or len(out) != len(parts) or not all(math.isfinite(v) for v in out):
+            self.fail(f"expected {self.metavar_text} ({self.count} finite numbers), got {value!r}", param, ctx)
+        return out
+
+
 def _plane(ctx, param, value):
     if value is None:
         return None
     from stages.geometry.plane import parse_plane
 
     try:
-        return parse_plane(value, "--support-plane")
+        return tuple(float(v) for v in parse_plane(value, "--support-plane"))
     except ShapesilError as exc:
         raise click.BadParameter(str(exc).split(": ", 1)[-1]) from None
 
@@ -76,8 +110,8 @@ def _plane(ctx, param, value):
 def support_plane_option(help_text="The plane the object stands on, world frame: n.x + d = 0 with the object on "
                          "the +n side (overrides views.json's support_plane)."):
     """``--support-plane nx,ny,nz,d``, the same in every command that takes one."""
-    return click.option("--support-plane", "support_plane", metavar="NX,NY,NZ,D", callback=_plane, default=None,
-                        help=help_text)
+    return click.option("--support-plane", "support_plane", type=Numbers(4, "NX,NY,NZ,D"), callback=_plane,
+                        default=None, help=help_text)
 
 
 def default_jobs(jobs):
@@ -164,6 +198,17 @@ def _floats(d):
     return convert
 
 
+class _FloatsText(click.ParamType):
+    """A stage's "floats" option as given: the flag's text, or a config file's array (checked by the callback)."""
+
+    name = "text"
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, (str, list, tuple)):
+            return value
+        self.fail(f"expected comma-separated numbers, got {value!r}", param, ctx)
+
+
 def _show(v):
     if isinstance(v, bool):
         return "on" if v else "off"
@@ -192,8 +237,8 @@ def click_option_for(d, flag=None, name=None, hidden=False):
         kw["type"] = click.Path()
     elif s.kind == "str":
         kw["type"] = click.Choice(s.choices) if s.choices else click.STRING
-    else:  # floats: "a,b,c"
-        kw["type"] = click.STRING
+    else:  # floats: "a,b,c" on the command line, a list from a config file
+        kw["type"] = _FloatsText()
         kw["callback"] = _floats(d)
         kw["metavar"] = s.metavar or ",".join(["N"] * (s.count or 2))
     if s.multiple:
@@ -439,6 +484,8 @@ def _toml_value(v):
         if math.isnan(v):
             return "nan"
         return repr(v)
+    if hasattr(v, "tolist"):  # a numpy array or scalar
+        return _toml_value(v.tolist())
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     return json.dumps(str(v), ensure_ascii=False)
@@ -497,6 +544,9 @@ def _click_schema(p):
                 out["exclusiveMaximum" if t.max_open else "maximum"] = t.max
     elif isinstance(t, click.Choice):
         out = {"type": "string", "enum": list(t.choices)}
+    elif isinstance(t, Numbers):
+        out = {"anyOf": [{"type": "array", "items": {"type": "number"}, "minItems": t.count, "maxItems": t.count},
+                         {"type": "string"}]}
     elif isinstance(t, click.Tuple):
         out = {"type": "array", "minItems": len(t.types), "maxItems": len(t.types)}
     else:

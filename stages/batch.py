@@ -490,7 +490,7 @@ def aggregate(values):
 
 
 def read_summary(path):
-    """Read and check a summary.json (format and stages/schemas/batch_summary.schema.json)."""
+    """Read and check a summary.json (format and stages/formats/schemas/batch_summary.schema.json)."""
     return read_json(path, "batch_summary")
 
 

@@ -7,6 +7,7 @@ import json
 import re
 from dataclasses import dataclass
 
+import click
 import pytest
 from click.testing import CliRunner
 
@@ -199,3 +200,141 @@ def test_group_level_verbosity_reaches_the_command(tmp_path, sample_capture):
     assert "carve" in r.stderr  # -v says what the stage did
     q = run("-q", "carve", sample_capture, "-o", tmp_path / "d.ply")
     assert q.exit_code == 0 and q.stderr == ""
+
+
+# --- every option of every command: print -> read -> print, and the run sees the values ----------
+
+def _non_default_value(p):
+    """A command-line value for click option ``p`` that is not its default (one item if repeatable)."""
+    from shapesil_cli.options import Numbers
+
+    t = p.type
+    stage = _declared_of(p)
+    default = stage.default if stage is not None else p.default
+    if p.opts[0] in EXAMPLES:
+        return EXAMPLES[p.opts[0]]
+    if p.is_flag and not p.count:
+        return None  # given as the flag that is not the default (see _args_for)
+    if p.count:
+        return "2"
+    if isinstance(t, Numbers):
+        return ",".join(["0.5"] * (t.count - 1) + ["0.25"])
+    if isinstance(t, click.Choice):
+        return next(c for c in t.choices if c != default)
+    if isinstance(t, click.IntRange):
+        lo = t.min if t.min is not None else 0
+        v = lo + 1 if default != lo + 1 else lo + 2
+        return str(min(v, t.max) if t.max is not None else v)
+    if isinstance(t, click.FloatRange):
+        lo = t.min if t.min is not None else 0.0
+        hi = t.max if t.max is not None else lo + 2.0
+        v = lo + (hi - lo) * 0.375
+        return repr(v if v != default else lo + (hi - lo) * 0.625)
+    if stage is not None and stage.spec.kind == "floats":
+        lo = stage.spec.min if stage.spec.min is not None else 0.0
+        hi = stage.spec.max if stage.spec.max is not None else lo + 2.0
+        vals = [lo + (hi - lo) * (0.25 + 0.125 * i) for i in range(stage.spec.count or 2)]
+        return ",".join(repr(v) for v in vals)
+    if stage is not None and stage.spec.kind == "str" and not stage.spec.choices:
+        return "text-value"
+    return "some/path.json"
+
+
+# options whose values have a form of their own
+EXAMPLES = {"--board": "7x5", "--square": "20mm", "--marker": "15mm", "--tcp": "0,0,0.1"}
+
+
+def _declared_of(p):
+    for cls in _ALL_STAGE_CLASSES:
+        for d in declared(cls):
+            if p.name == f"{d.section}__{d.name}":
+                return d
+    return None
+
+
+def _all_stage_classes():
+    out = []
+    for cmd in all_commands().values():
+        out += [c for c in cmd.stage_classes if c not in out]
+    return tuple(out)
+
+
+_ALL_STAGE_CLASSES = _all_stage_classes()
+
+
+def _args_for(cmd):
+    """{flag: [args]}: every stage option and configurable option of ``cmd`` set to a non-default value."""
+    args = {}
+    for p in cmd.stage_params() + cmd.configurable_params():
+        if p.hidden:
+            continue
+        if p.is_flag and not p.count:
+            d = _declared_of(p)
+            default = d.default if d is not None else p.default
+            on, off = (p.opts[0], p.secondary_opts[0]) if p.secondary_opts else (p.opts[0], None)
+            args[p.opts[0]] = [off if default and off else on]
+            continue
+        args[p.opts[0]] = [p.opts[0], _non_default_value(p)]
+    return args
+
+
+def _flags_and_seed(path, cmd, tmp_path):
+    """(flags, seed config) setting every option: an option the chosen values exclude on the command line
+    (a colour threshold with another --segment-method) goes into the seed config, where it is allowed."""
+    from shapesil_cli.options import _toml_value
+
+    args, seed = _args_for(cmd), {}
+    cfg = tmp_path / "seed.toml"
+    for _ in range(50):
+        lines = ['format = "shapesil.config/1"']
+        for section, values in seed.items():
+            lines += [f"[{section}]"] + [f"{k} = {_toml_value(v)}" for k, v in values.items()]
+        cfg.write_text("\n".join(lines) + "\n")
+        flat = [a for v in args.values() for a in v]
+        r = run(*path, "--config", cfg, *flat, "--print-config")
+        m = re.search(r"Invalid value for '(--[a-z0-9-]+)': only applies", r.output)
+        if r.exit_code == 0 or m is None:
+            return flat, cfg, r
+        p = next(q for q in cmd.stage_params() if m.group(1) in q.opts)
+        d = _declared_of(p)
+        text = args.pop(m.group(1))[-1]
+        seed.setdefault(d.section, {})[d.name] = check_value(d, float(text) if d.spec.kind in ("int", "float")
+                                                             else text, "seed")
+    raise AssertionError("the options never settled")
+
+
+def _required_arguments(cmd):
+    return [f"arg{i}" for i, p in enumerate(cmd.params) if isinstance(p, click.Argument) and p.required]
+
+
+# capture's and calibrate's own options (--target, --board, ...) are being rebuilt on the options model
+MOVING = {"capture": pytest.mark.xfail(strict=False, reason="capture options are being moved onto the options "
+                                                            "model (issue 21)"),
+          "calibrate": pytest.mark.xfail(strict=False, reason="calibrate options are being moved onto the options "
+                                                              "model (issue 21)")}
+
+
+@pytest.mark.parametrize("path", [pytest.param(p, marks=MOVING[p[0]]) if p[0] in MOVING else p
+                                  for p in sorted(all_commands())], ids=" ".join)
+def test_every_option_round_trips_through_a_config_file_and_reaches_the_run(path, tmp_path, monkeypatch):
+    cmd = all_commands()[path]
+    args, seed, first = _flags_and_seed(path, cmd, tmp_path)
+    assert first.exit_code == 0, (args, first.output)
+    defaults = run(*path, "--print-config").output
+    changed = {line for line in first.output.splitlines() if "=" in line and not line.startswith("#")}
+    unchanged = changed & set(defaults.splitlines())
+    assert unchanged <= {'format = "shapesil.config/1"'}, f"options left at their defaults: {unchanged}"
+    cfg = tmp_path / "rt.toml"
+    cfg.write_text(first.output)
+    again = run(*path, "--config", cfg, "--print-config")
+    assert again.exit_code == 0, again.output
+    assert again.output == first.output
+    # the run gets the same values from the file as from the flags
+    seen = []
+    monkeypatch.setattr(cmd, "callback", lambda **kw: seen.append(kw))
+    inputs = _required_arguments(cmd)
+    out = ["-o", str(tmp_path / "out")] if any(p.name == "output" for p in cmd.params) else []
+    by_flags = run(*path, "--config", seed, *inputs, *out, *args)
+    by_file = run(*path, "--config", cfg, *inputs, *out)
+    assert by_flags.exit_code == 0 and by_file.exit_code == 0, (by_flags.output, by_file.output)
+    assert len(seen) == 2 and seen[0] == seen[1]

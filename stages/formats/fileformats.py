@@ -2,7 +2,7 @@
 
 Every JSON file carries ``"format": "shapesil.<kind>/<version>"``; readers check the
 kind, refuse newer versions, migrate older ones, and validate against the JSON
-Schema shipped in ``stages/schemas/<kind>.schema.json``. Paths inside a JSON file are
+Schema shipped in ``stages/formats/schemas/<kind>.schema.json``. Paths inside a JSON file are
 relative to that file. Every write is atomic (temporary file in the same folder,
 then rename), so a failed stage leaves nothing half-written.
 """
