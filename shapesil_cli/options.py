@@ -102,7 +102,7 @@ def _plane(ctx, param, value):
     from stages.geometry.plane import parse_plane
 
     try:
-        return tuple(float(v) for v in parse_plane(value, "--support-plane"))
+        return parse_plane(value, "--support-plane")  # (4,) float64, as the stages take it
     except ShapesilError as exc:
         raise click.BadParameter(str(exc).split(": ", 1)[-1]) from None
 

@@ -337,4 +337,19 @@ def test_every_option_round_trips_through_a_config_file_and_reaches_the_run(path
     by_flags = run(*path, "--config", seed, *inputs, *out, *args)
     by_file = run(*path, "--config", cfg, *inputs, *out)
     assert by_flags.exit_code == 0 and by_file.exit_code == 0, (by_flags.output, by_file.output)
-    assert len(seen) == 2 and seen[0] == seen[1]
+    assert len(seen) == 2 and _plain(seen[0]) == _plain(seen[1])
+
+
+def _plain(v):
+    """Values a callback receives made comparable (numpy arrays as lists, options objects as dicts)."""
+    import dataclasses
+
+    if hasattr(v, "tolist"):
+        return v.tolist()
+    if dataclasses.is_dataclass(v):
+        return {f.name: _plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    return v
