@@ -11,7 +11,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 OUT    := out
 
-.PHONY: help install demo test test-fast bench sample-data config-schema clean
+.PHONY: help install demo test test-fast test-installed bench sample-data config-schema clean
 
 help: ## List the targets
 	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | sed -E 's/:.*## /\t/' | awk -F'\t' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -31,6 +31,15 @@ demo: $(STAMP) ## Reconstruct the bundled sample capture and evaluate it against
 test: $(STAMP) ## Run the whole test suite (the command CI runs)
 	$(BIN)/pytest -q
 
+WHEEL_VENV := .venv-wheel
+test-installed: ## Build a wheel, install it into a fresh venv and run the README's blocks and --config there
+	rm -rf dist $(WHEEL_VENV)
+	$(PYTHON) -m venv $(WHEEL_VENV)
+	$(WHEEL_VENV)/bin/python -m pip install --quiet --upgrade pip
+	$(WHEEL_VENV)/bin/python -m pip wheel --quiet --no-deps -w dist .
+	$(WHEEL_VENV)/bin/python -m pip install --quiet "$$(ls dist/shapesil-*.whl)[test]"
+	SHAPESIL_EXPECT_INSTALLED=1 $(WHEEL_VENV)/bin/python -P -m pytest -q -p no:cacheprovider tests/test_readme.py
+
 test-fast: $(STAMP) ## Run the tests not marked slow
 	$(BIN)/pytest -q -m "not slow"
 
@@ -44,4 +53,4 @@ config-schema: $(STAMP) ## Rebuild shapesil_cli/config.schema.json from the opti
 	$(BIN)/python -m shapesil_cli.config_schema
 
 clean: ## Remove outputs and the virtual environment
-	rm -rf $(OUT) $(VENV) *.egg-info .pytest_cache
+	rm -rf $(OUT) $(VENV) $(WHEEL_VENV) dist *.egg-info .pytest_cache
