@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import difflib
 import json
+from pathlib import Path
 
 import click
 
 from stages.errors import ShapesilError
+from stages.formats.gripper_file import PRESETS
 from stages.grasp import CONFIDENT, GraspOptions, parse_tcp, run_grasp
 
 from .options import output_option, overwrite_option, shapesil_command, support_plane_option
@@ -52,6 +55,13 @@ def grasp(superquadric, output, support_plane, handeye, tcp, moveit, moveit_fram
             parse_tcp(tcp)
         except ShapesilError as exc:
             raise click.BadParameter(str(exc).split(": ", 1)[-1], param_hint="'--tcp'") from None
+    g = grasp_options.gripper
+    if g not in PRESETS and Path(g).suffix.lower() != ".json" and not Path(g).exists():
+        # a name, not a file: a mistyped preset is a usage error, not a missing file
+        close = difflib.get_close_matches(g, list(PRESETS), n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise click.BadParameter(f"{g!r} is not a built-in gripper{hint}: the presets are {', '.join(PRESETS)}; "
+                                 "or give a gripper.json file", param_hint="'--gripper'")
     frame = moveit_frame or ("base_link" if handeye is not None else "world")
     doc = run_grasp(superquadric, output, grasp_options, support_plane, handeye, tcp, moveit, frame, overwrite)
     grasps = doc["grasps"]

@@ -204,7 +204,7 @@ def quality_warnings(q):
         rec = q.get("view_recall") or {}
         low = min(rec, key=rec.get) if rec else q["worst_view"]
         if rec and rec[low] < 0.97:
-            why = (f"view {low!r}'s silhouette holds {100 * (1 - rec[low]):.0f}% more than the superquadric explains: "
+            why = (f"the silhouette of view {low!r} holds {100 * (1 - rec[low]):.0f}% more than the superquadric explains: "
                    "the object may not be a single superquadric (an L, two parts, a handle), or the segmentation "
                    "merged something into it")
         else:

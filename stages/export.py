@@ -35,7 +35,7 @@ import numpy as np
 from scipy.special import betaln
 
 from stages.errors import ShapesilError
-from stages.formats.fileformats import atomic_path, check_output
+from stages.formats.fileformats import atomic_path, check_output, metres_per, normalise_units
 from stages.formats.superquadric_file import read_superquadric
 from stages.geometry import superquadric as sq
 from stages.geometry.poses import make_transform, matrix_to_abc
@@ -47,20 +47,9 @@ MAX_RESOLUTION = 2048  # 2 million vertices: the biggest mesh a planner or viewe
 DEFAULT_DENSITY = 1000.0  # kg/m^3 (water), used for a URDF when neither mass nor density is given
 
 # metres per unit
-UNIT_SCALE = {
-    "m": 1.0, "metre": 1.0, "meter": 1.0, "metres": 1.0, "meters": 1.0,
-    "dm": 0.1, "cm": 0.01, "mm": 0.001, "um": 1e-6, "µm": 1e-6,
-    "in": 0.0254, "inch": 0.0254, "ft": 0.3048,
-}
-
-
 def unit_scale(units, what):
-    """Metres per ``units``; raises naming ``what`` for an unknown unit."""
-    key = str(units).strip().lower() if units is not None else "m"
-    if key not in UNIT_SCALE:
-        known = ", ".join(sorted({"m", "dm", "cm", "mm", "um", "in", "ft"}))
-        raise ShapesilError(f"{what}: unknown length unit {units!r} (known: {known})")
-    return UNIT_SCALE[key]
+    """Metres per ``units``; raises naming ``what`` for an unknown unit (one table: fileformats.LENGTH_UNITS)."""
+    return metres_per("m" if units is None else units, what)
 
 
 # --- closed-form moments ----------------------------------------------------------
@@ -250,7 +239,7 @@ def run_export(superquadric_path, out_path, resolution=DEFAULT_RESOLUTION, frame
             raise ShapesilError(f"{out_path}: {ext} files are in metres; --units does not apply")
         out_units = "m"
     else:
-        out_units = units or src_units
+        out_units = normalise_units(units, "--units") if units else src_units
     scale = src_scale / unit_scale(out_units, "--units") if out_units != src_units else 1.0
     if ext != ".urdf" and (mass is not None or density is not None):
         raise ShapesilError(f"{out_path}: --mass and --density apply to .urdf only")

@@ -436,10 +436,14 @@ class Uncertainty:
     trust: float                 # probability the superquadric describes the object
 
     def to_dict(self, units):
+        """Every quantity with its unit: lengths in ``units`` (say so in their ``units`` key), angles in
+        degrees (``_deg``), the size error as a fraction of each half-extent (``_fraction``), the
+        friction coefficient and the trust as plain numbers (dimensionless)."""
         return {"gripper_position_rms": self.gripper_position, "gripper_rotation_rms_deg": math.degrees(self.gripper_rotation),
                 "object_position_rms": self.object_position, "object_rotation_rms_deg": math.degrees(self.object_rotation),
-                "object_size_sd": self.object_size.tolist(), "friction_mean": self.friction,
-                "friction_sd": self.friction_sd, "model_trust": self.trust, "units": units}
+                "object_size_sd_fraction": self.object_size.tolist(), "friction_mean": self.friction,
+                "friction_sd": self.friction_sd, "model_trust": self.trust, "units": units,
+                "units_apply_to": ["gripper_position_rms", "object_position_rms"]}
 
 
 def uncertainty_for(x, quality, opt, units_m):

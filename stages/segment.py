@@ -889,7 +889,7 @@ def load_backgrounds(background, views):
         raise ShapesilError(f"{path}: no such file or folder (background)")
     for v, img in zip(views, out):
         if (img.shape[1], img.shape[0]) != (v.camera.width, v.camera.height):
-            raise ShapesilError(f"{background}: background is {img.shape[1]}x{img.shape[0]} but view {v.name!r}'s camera is "
+            raise ShapesilError(f"{background}: background is {img.shape[1]}x{img.shape[0]} but the camera of view {v.name!r} is "
                                 f"{v.camera.width}x{v.camera.height}")
     return out
 

@@ -90,7 +90,7 @@ def missing_sil(doc):
     (nan_pose, ["views/0/world_from_camera/0/3 is NaN, not a finite number"]),
     (skew_pose, ["view 'view_01' world_from_camera: rotation is not orthonormal"]),
     (singular_k, ["view 'view_02' camera: K is not invertible"]),
-    (wrong_size, ["view_00.png: image is 320x240 but view 'view_00'", "640x240"]),
+    (wrong_size, ["view_00.png: image is 320x240 but the camera of view 'view_00' is 640x240"]),
     (one_view, ["at least two views"]),
     (newer, ["newer than this shapesil reads"]),
     (wrong_kind, ["is a 'scene' file, expected 'views'"]),
@@ -131,7 +131,6 @@ def test_empty_silhouette_names_the_view(work):
 
 @pytest.mark.parametrize("make, needles", [
     (lambda p: write_ply(p, np.random.default_rng(0).normal(size=(10, 3))), ["has 10 points, need at least 20"]),
-    (lambda p: write_ply(p, np.vstack([np.random.default_rng(0).normal(size=(50, 3)), [[0, np.nan, 0]]])), ["NaN or infinite"]),
     (lambda p: p.write_text("nonsense"), ["not a PLY file"]),
 ])
 def test_bad_clouds_for_fit(tmp_path, make, needles):
@@ -179,3 +178,76 @@ def test_bad_usage_is_exit_code_2(work):
     assert run(["reconstruct", work, "-o", "x", "--points", "abc"]).exit_code == 2
     assert run(["fit"]).exit_code == 2
     assert run(["nonsense-command"]).exit_code == 2
+
+
+# --- inputs that say what they mean ------------------------------------------------------------
+
+def misspelt_silhouette(doc):
+    doc["views"][1]["silhoutte"] = doc["views"][1].pop("silhouette")
+
+
+def misspelt_plane(doc):
+    doc["suport_plane"] = [0, 0, 1, 0]
+
+
+def misspelt_camera_key(doc):
+    doc["views"][0]["camera"]["distortion"] = doc["views"][0]["camera"].pop("dist", [0, 0, 0, 0, 0])
+
+
+@pytest.mark.parametrize("command", ["carve", "reconstruct", "segment"])
+@pytest.mark.parametrize("fn, needles", [
+    (misspelt_silhouette, ["view 'view_01': unknown key 'silhoutte'; did you mean 'silhouette'?"]),
+    (misspelt_plane, ["unknown key 'suport_plane'; did you mean 'support_plane'?"]),
+    (misspelt_camera_key, ["view 'view_00' camera: unknown key 'distortion'"]),
+])
+def test_an_unknown_key_in_views_json_is_an_error_naming_the_closest_known_one(work, command, fn, needles):
+    views = spoil(work, fn)
+    out = work.parent / ("cloud.ply" if command == "carve" else "out")
+    r = run([command, views, "-o", out])
+    assert_clean_failure(r, out, str(views), *needles)
+
+
+def test_a_key_of_its_own_is_kept(work, tmp_path):
+    views = spoil(work, lambda d: d.update({"x-lab": {"bench": 3}}))
+    r = run(["segment", views, "-o", tmp_path / "seg", "--segment-method", "nonblack"])
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "seg" / "views.json").read_text())["x-lab"] == {"bench": 3}
+
+
+def test_unit_names_are_normalised_on_read_so_every_command_agrees(work, tmp_path):
+    views = spoil(work, lambda d: d.update({"units": "meter"}))
+    truth = json.loads((work / "truth.json").read_text())
+    truth["units"] = "metres"
+    (work / "truth.json").write_text(json.dumps(truth))
+    out = tmp_path / "out"
+    r = run(["reconstruct", views, "-o", out, "--no-refine"])
+    assert r.exit_code == 0, r.output
+    assert json.loads((out / "superquadric.json").read_text())["units"] == "m"
+    r = run(["evaluate", out / "superquadric.json", "--truth", work / "truth.json"])
+    assert r.exit_code == 0, r.output
+    bad = spoil(work, lambda d: d.update({"units": "furlong"}))
+    r = run(["carve", bad, "-o", tmp_path / "c.ply"])
+    assert_clean_failure(r, tmp_path / "c.ply", "units: unknown length unit 'furlong' (known: m, dm, cm, mm")
+
+
+def test_nan_points_are_dropped_with_a_warning_giving_the_count(tmp_path):
+    rng = np.random.default_rng(3)
+    pts = rng.normal(size=(300, 3)) * [0.03, 0.02, 0.01]
+    pts[::10] = np.nan  # a depth camera's "no depth here"
+    pts[5] = [np.inf, 0, 0]
+    cloud = tmp_path / "depth.ply"
+    write_ply(cloud, pts)
+    r = run(["fit", cloud, "-o", tmp_path / "sq.json"])
+    assert r.exit_code == 0, r.output
+    assert f"{cloud}: dropped 31 of 300 point(s) with NaN or infinite coordinates" in r.stderr
+    all_bad = tmp_path / "none.ply"
+    write_ply(all_bad, np.full((30, 3), np.nan))
+    r = run(["fit", all_bad, "-o", tmp_path / "sq2.json"])
+    assert_clean_failure(r, tmp_path / "sq2.json", "has 0 points after dropping 30 with NaN or infinite")
+
+
+def test_an_unknown_gripper_preset_is_a_usage_error_listing_the_presets(tmp_path, capture_dir):
+    r = run(["grasp", tmp_path / "sq.json", "-o", tmp_path / "g.json", "--gripper", "robotiq-2f58"])
+    assert r.exit_code == 2, r.output
+    assert "'robotiq-2f58' is not a built-in gripper (did you mean 'robotiq-2f85'?)" in r.output
+    assert "panda, robotiq-2f85, robotiq-2f140" in r.output and "no such file" not in r.output

@@ -70,7 +70,9 @@ def test_the_code_under_test_is_the_installed_package_when_asked():
 
     if os.environ.get("SHAPESIL_EXPECT_INSTALLED"):
         for module in (stages, shapesil_cli):
-            assert PROJECT not in Path(module.__file__).resolve().parents, f"{module.__name__} from the checkout"
+            where = Path(module.__file__).resolve().parent
+            assert where != PROJECT / module.__name__ and "site-packages" in where.parts, \
+                f"{module.__name__} comes from {where}, not from an installed copy"
     for module in (stages, shapesil_cli):  # the files --config and every reader need ship with the package
         root = Path(module.__file__).parent
         assert (root / "formats" / "schemas" / "views.schema.json").is_file() if module is stages else \

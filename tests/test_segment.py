@@ -334,7 +334,7 @@ def capture(tmp_path_factory):
     doc = json.loads(path.read_text())
     for v in doc["views"]:
         v["robot"] = {"base_from_flange": "kept"}
-    doc["note"] = "top-level keys are kept too"
+    doc["x-note"] = "a key of its own (x-) is kept too"
     path.write_text(json.dumps(doc))
     return path
 
@@ -361,7 +361,7 @@ def test_cli_segments_a_capture(capture, tmp_path):
     doc = json.loads((out / "views.json").read_text())
     assert doc["segment"]["method"] == "auto" and doc["segment"]["options"]["holes"] == "fill"
     assert doc["segment"]["source"] == "../capture/views.json"
-    assert doc["note"] == "top-level keys are kept too"
+    assert doc["x-note"] == "a key of its own (x-) is kept too"
     for v, d in zip(vs.views, doc["views"]):
         assert d["silhouette"] == f"{v.name}.png" and d["image"] == f"../capture/images/{v.name}.png"
         assert d["robot"] == {"base_from_flange": "kept"}

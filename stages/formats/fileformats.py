@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import math
 import os
 import re
@@ -62,6 +63,37 @@ def format_string(kind):
 
 # A folder output carries this manifest: which command wrote which of its files, so
 # ``--overwrite`` replaces exactly those and leaves everything else alone.
+# --- length units --------------------------------------------------------------
+
+# Metres per unit, under the one name every file and output uses.
+LENGTH_UNITS = {"m": 1.0, "dm": 0.1, "cm": 0.01, "mm": 0.001, "um": 1e-6, "in": 0.0254, "ft": 0.3048}
+_UNIT_NAMES = {
+    "meter": "m", "meters": "m", "metre": "m", "metres": "m",
+    "decimeter": "dm", "decimeters": "dm", "decimetre": "dm", "decimetres": "dm",
+    "centimeter": "cm", "centimeters": "cm", "centimetre": "cm", "centimetres": "cm",
+    "millimeter": "mm", "millimeters": "mm", "millimetre": "mm", "millimetres": "mm",
+    "micrometer": "um", "micrometers": "um", "micrometre": "um", "micrometres": "um", "µm": "um", "micron": "um",
+    "microns": "um", "inch": "in", "inches": "in", "foot": "ft", "feet": "ft",
+}
+
+
+def normalise_units(units, what="units"):
+    """The one name of a length unit (``"meter"`` -> ``"m"``, ``"Millimetres"`` -> ``"mm"``), or
+    ShapesilError naming ``what``: every reader normalises a file's ``units`` so that files
+    saying the same unit in other words agree."""
+    key = str(units).strip().lower() if isinstance(units, str) else None
+    key = _UNIT_NAMES.get(key, key)
+    if key not in LENGTH_UNITS:
+        raise ShapesilError(f"{what}: unknown length unit {units!r} (known: {', '.join(LENGTH_UNITS)}, or their "
+                            "names: metre, millimetre, ...)")
+    return key
+
+
+def metres_per(units, what="units"):
+    """Metres per one ``units`` (any name ``normalise_units`` knows)."""
+    return LENGTH_UNITS[normalise_units(units, what)]
+
+
 MANIFEST_NAME = ".shapesil-output.json"
 _TMP_TAG = ".tmp-"  # temporaries: .<name>.tmp-<pid>-<random>
 
@@ -518,6 +550,8 @@ def read_json(path, kind):
         version += 1
     doc["format"] = format_string(kind)
     validate(doc, kind, path)
+    if "units" in doc:
+        doc["units"] = normalise_units(doc["units"], f"{path}: units")
     return doc
 
 
@@ -608,6 +642,8 @@ def read_cloud(path, min_points=20):
                 raise ShapesilError(f"{path}: the shapesil metadata comment in the PLY header is not a JSON object")
             check_format(meta, "cloud", f"{path} (PLY header)")
             validate(meta, "cloud", f"{path} (PLY header)")
+            if "units" in meta:
+                meta["units"] = normalise_units(meta["units"], f"{path} (PLY header): units")
     return pts, meta, viewpoints
 
 
@@ -691,11 +727,16 @@ def read_ply(path, min_points=1):
             raise ShapesilError(f"{path}: truncated PLY ({len(body)} bytes of vertex data, need {dtype.itemsize * count})")
         rec = np.frombuffer(body, dtype=dtype, count=count)
         pts = np.column_stack([rec[a].astype(np.float64) for a in "xyz"])
+    finite = np.isfinite(pts).all(axis=1)
+    if not finite.all():  # a depth camera writes NaN where it measured no depth: those points say nothing
+        bad = int((~finite).sum())
+        pts = pts[finite]
+        logging.getLogger("shapesil").warning(
+            f"warning: {path}: dropped {bad} of {len(finite)} point(s) with NaN or infinite coordinates "
+            "(no measurement there)")
     if len(pts) < min_points:
-        raise ShapesilError(f"{path}: has {len(pts)} points, need at least {min_points}")
-    if not np.all(np.isfinite(pts)):
-        bad = int((~np.isfinite(pts).all(axis=1)).sum())
-        raise ShapesilError(f"{path}: {bad} point(s) have NaN or infinite coordinates")
+        dropped = f" after dropping {int((~finite).sum())} with NaN or infinite coordinates" if not finite.all() else ""
+        raise ShapesilError(f"{path}: has {len(pts)} points{dropped}, need at least {min_points}")
     return pts, comments
 
 

@@ -27,11 +27,11 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from stages.errors import ShapesilError
-from stages.formats.fileformats import format_string, read_json
+from stages.formats.fileformats import LENGTH_UNITS, format_string, normalise_units, read_json
 from stages.geometry.poses import check_rigid, make_transform, rot_z
 
 LENGTHS = ("max_opening", "min_opening", "finger_length", "finger_width", "finger_thickness", "pad_length")
-UNIT_METRES = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+UNIT_METRES = LENGTH_UNITS  # the one table of length units
 
 
 @dataclass(frozen=True)
@@ -84,6 +84,7 @@ class Gripper:
 
 def length_factor(src, dst, what="lengths"):
     """Factor turning lengths in ``src`` units into ``dst`` units (m, cm, mm)."""
+    src, dst = normalise_units(src, what), normalise_units(dst, what)
     if src == dst:
         return 1.0
     if src not in UNIT_METRES or dst not in UNIT_METRES:

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from stages.errors import ShapesilError
-from stages.formats.fileformats import check_format, load_json, read_text, resolve, validate, write_bytes
+from stages.formats.fileformats import check_format, load_json, normalise_units, read_text, resolve, validate, write_bytes
 from stages.geometry.poses import check_rigid, e6pos_to_matrix, format_e6pos, matrix_to_e6pos, parse_e6pos
 
 log = logging.getLogger("shapesil")
@@ -43,6 +43,7 @@ _SPLIT = re.compile(r"[\s,;]+")
 
 def unit_factor(src, dst):
     """Factor that turns a length in unit ``src`` into unit ``dst`` (``"m"`` or ``"mm"``)."""
+    src, dst = (normalise_units(u, "poses") if isinstance(u, str) and u not in UNITS else u for u in (src, dst))
     for u in (src, dst):
         if u not in UNITS:
             raise ShapesilError(f"unknown length unit {u!r} (use one of {', '.join(UNITS)})")
@@ -189,7 +190,7 @@ def _read_views_poses(path, units):
     doc = load_json(path)
     check_format(doc, "views", path)
     validate(doc, "views", path)
-    file_units = doc.get("units", "m")
+    file_units = normalise_units(doc.get("units", "m"), f"{path}: units")
     if file_units not in UNITS:
         raise ShapesilError(f"{path}: units {file_units!r} not supported (use one of {', '.join(UNITS)})")
     if units is not None and units != file_units:

@@ -1,8 +1,10 @@
 """views.json: the capture a pipeline run works on (``shapesil.views/1``).
 
 A ViewSet is the parsed, checked file: per view a name, a Camera, the
-``world_from_camera`` pose and the (resolved) image and silhouette paths, plus any
-extra keys, which are kept and written back unchanged. An optional top-level
+``world_from_camera`` pose and the (resolved) image and silhouette paths, plus the
+other keys the format has (capture's robot records) and a file's own ``x-`` keys,
+which are kept and written back unchanged. Any other key is an error naming it and
+the closest known one (a misspelt ``silhoutte`` must not silently mean "segment this"). An optional top-level
 ``truth`` names the capture's truth.json (relative to the file, like every path);
 it is resolved on reading and written relative to wherever the views are written,
 so every stage that writes a views.json carries it on.
@@ -60,7 +62,7 @@ class View:
         h, w = shape[:2]
         if (w, h) != (self.camera.width, self.camera.height):
             raise ShapesilError(
-                f"{path}: image is {w}x{h} but view {self.name!r}'s camera is "
+                f"{path}: image is {w}x{h} but the camera of view {self.name!r} is "
                 f"{self.camera.width}x{self.camera.height}"
             )
 
@@ -133,12 +135,38 @@ def truth_reference(views_path):
     return truth_of(ViewSet([], path=views_path, truth=resolve(views_path, ref) if isinstance(ref, str) and ref else None))
 
 
+# The keys shapesil.views/1 has (a new key comes with a new version). Beyond them a file may carry
+# its own data under keys starting with "x-", which are kept and passed on like the rest.
+TOP_KEYS = ("format", "units", "views", "truth", "support_plane", "segment", "capture")
+VIEW_KEYS = ("name", "image", "silhouette", "camera", "world_from_camera",
+             # written by capture: the robot's pose and record, the plan, times, the image's details
+             "base_from_flange", "pose_source", "robot", "planned", "timestamps", "image_info")
+CAMERA_KEYS = ("width", "height", "K", "dist")
+
+
+def check_keys(mapping, known, what):
+    """ShapesilError naming the first key of ``mapping`` not in ``known`` (and the closest known one)."""
+    import difflib
+
+    for key in mapping:
+        if key in known or (isinstance(key, str) and key.startswith("x-")):
+            continue
+        close = difflib.get_close_matches(str(key), known, n=1, cutoff=0.6)
+        hint = f"; did you mean {close[0]!r}?" if close else f" (known: {', '.join(known)})"
+        raise ShapesilError(f"{what}: unknown key {key!r}{hint} (a key of your own must start with 'x-')")
+
+
 def read_views(path):
     """Read and check a views.json; errors name the file and the view."""
     path = Path(path)
     if path.is_dir():
         path = path / "views.json"
     doc = read_json(path, "views")
+    check_keys(doc, TOP_KEYS, str(path))
+    for i, v in enumerate(doc["views"]):
+        check_keys(v, VIEW_KEYS, f"{path}: view {v.get('name', i)!r}")
+        if isinstance(v.get("camera"), dict):
+            check_keys(v["camera"], CAMERA_KEYS, f"{path}: view {v.get('name', i)!r} camera")
     views = []
     seen = set()
     for i, v in enumerate(doc["views"]):
