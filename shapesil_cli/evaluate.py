@@ -37,7 +37,8 @@ def evaluate(superquadric, truth, output, overwrite):
         if truth is None:
             raise click.UsageError(f"{superquadric}: names no truth (no fit.truth, and its views have none): give --truth")
     if output:
-        check_output(output, overwrite, inputs=[superquadric, truth])
+        check_output(output, overwrite, inputs=[superquadric, truth], command="evaluate",
+                     writes=("evaluation", (".json",)))
     t0 = time.perf_counter()
     doc = run_evaluate(superquadric, truth)
     log.info("evaluate: IoU %.4f, v_f %.4f, centre error %.3g (%.2f%% of the largest half-size), %.0f ms",

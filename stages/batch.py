@@ -49,6 +49,7 @@ from stages.errors import ShapesilError
 from stages.formats.fileformats import (
     atomic_dir,
     atomic_path,
+    check_not_input,
     check_output,
     clean_stale_temporaries,
     dumps,
@@ -531,13 +532,16 @@ def run_batch(root, results_dir, options=None, jobs=None, scheduler=None, force=
     results_dir = Path(results_dir)
     options = (options or BatchOptions()).resolved()
     jobs = jobs or os.cpu_count() or 1
+    if root.is_dir() and results_dir.resolve() == root.resolve():
+        raise ShapesilError(f"{results_dir}: is the folder this batch reads (ROOT); choose a results folder "
+                            "outside it")
     datasets = discover(root, results_dir)
     if not datasets:
         raise ShapesilError(f"{root}: no captures found (folders with a views.json)")
-    if results_dir.resolve() == root.resolve():
-        raise ShapesilError(f"{results_dir}: the results folder must differ from ROOT")
     if (results_dir / "views.json").is_file() or any(results_dir.resolve() == d.views.parent.resolve() for d in datasets):
         raise ShapesilError(f"{results_dir}: is a capture folder; choose another results folder")
+    # results inside ROOT would be read by the next batch over ROOT (its segmented copies are captures too)
+    check_not_input(results_dir, input_folders=[root], folder=True)
     _check_results_dir(results_dir, overwrite)
     check_output(results_dir, True, folder=True, inputs=[root] + [d.views for d in datasets])
     client = connect_dask(scheduler) if scheduler else None  # unreachable: fail before writing anything

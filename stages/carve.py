@@ -489,7 +489,7 @@ def run_carve(views_path, output, options=None, overwrite=False, support_plane=N
     """File-level entry: views.json -> cloud.ply. Returns the carve info. ``support_plane``
     ((4,), world frame) overrides views.json's; ``progress(i, n, label)`` is told per step."""
     viewset = read_views(views_path)
-    check_output(output, overwrite, inputs=viewset.files())
+    check_output(output, overwrite, inputs=viewset.files(), command="carve", writes=("cloud", (".ply",)))
     if len(viewset) < 2:
         raise ShapesilError(f"{viewset.path}: carving needs at least two views, the file has {len(viewset)}")
     t0 = time.perf_counter()

@@ -35,7 +35,7 @@ import numpy as np
 from scipy.special import betaln
 
 from stages.errors import ShapesilError
-from stages.formats.fileformats import atomic_path, check_output, metres_per, normalise_units
+from stages.formats.fileformats import MESH_MARK, atomic_path, check_output, metres_per, normalise_units
 from stages.formats.superquadric_file import read_superquadric
 from stages.geometry import superquadric as sq
 from stages.geometry.poses import make_transform, matrix_to_abc
@@ -111,15 +111,21 @@ def superquadric_mesh(x, resolution=DEFAULT_RESOLUTION, frame="world", scale=1.0
 
 
 def _mesh_bytes(mesh, ext):
+    """The mesh file's bytes, each marked as shapesil's (``MESH_MARK``: a PLY comment, the STL header,
+    an OBJ comment, the glTF generator), so that ``--overwrite`` knows the file is an export's."""
+    mark = MESH_MARK.encode()
     if ext == ".ply":
-        return mesh.export(file_type="ply", encoding="binary")
+        data = mesh.export(file_type="ply", encoding="binary")
+        first = data.index(b"\n", data.index(b"\nformat ") + 1) + 1
+        return data[:first] + b"comment " + mark + b"\n" + data[first:]
     if ext == ".stl":
-        return mesh.export(file_type="stl")
+        data = mesh.export(file_type="stl")
+        return mark.ljust(80, b" ") + data[80:]  # the binary STL's free 80-byte header
     if ext == ".obj":
         text = mesh.export(file_type="obj", include_normals=False, include_texture=False)
-        return text.encode() if isinstance(text, str) else text
+        return b"# " + mark + b"\n" + (text.encode() if isinstance(text, str) else text)
     if ext == ".glb":
-        return mesh.export(file_type="glb")
+        return mesh.export(file_type="glb", tree_postprocessor=lambda tree: tree["asset"].update(generator=MESH_MARK))
     raise ShapesilError(f"unsupported mesh format {ext!r}")
 
 
@@ -245,7 +251,8 @@ def run_export(superquadric_path, out_path, resolution=DEFAULT_RESOLUTION, frame
         raise ShapesilError(f"{out_path}: --mass and --density apply to .urdf only")
     targets = [out_path] + ([urdf_mesh_path(out_path)] if ext == ".urdf" else [])
     for t in targets:
-        check_output(t, overwrite, inputs=[superquadric_path])
+        kind = "urdf" if t.suffix.lower() == ".urdf" else "mesh"
+        check_output(t, overwrite, inputs=[superquadric_path], command="export", writes=(kind, (t.suffix.lower(),)))
     check_exportable(x, superquadric_path)
 
     y = scaled_params(x, scale)

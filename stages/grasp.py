@@ -708,8 +708,9 @@ def run_grasp(superquadric, output, options=None, support_plane=None, handeye=No
     outputs = [output] + ([Path(moveit)] if moveit else [])
     if moveit and Path(moveit).resolve() == output.resolve():
         raise ShapesilError(f"{moveit}: the MoveIt file must differ from the grasps file")
-    for p in outputs:
-        check_output(p, overwrite, inputs=[superquadric, handeye, opt.gripper if Path(str(opt.gripper)).suffix else None])
+    for p, writes in zip(outputs, [("grasps", (".json",)), ("moveit", (".yaml", ".yml", ".json"))]):
+        check_output(p, overwrite, inputs=[superquadric, handeye, opt.gripper if Path(str(opt.gripper)).suffix else None],
+                     command="grasp", writes=writes)
     x, sq_doc = read_superquadric(superquadric)
     units = sq_doc.get("units", "m")
     gripper = load_gripper(opt.gripper)

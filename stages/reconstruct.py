@@ -42,6 +42,8 @@ from stages.stage_options import option
 
 log = logging.getLogger("shapesil")
 
+# what fit writes: a superquadric file, named .json
+SUPERQUADRIC_OUTPUT = ("superquadric", (".json",))
 REFINE_COST_UNITS = "px (RMS signed distance of silhouette boundary points to the outline)"
 
 
@@ -223,7 +225,7 @@ def run_reconstruct(views_path, out_dir, options=None, overwrite=False, progress
     opt = options or ReconstructOptions()
     out_dir = Path(out_dir)
     viewset = read_views(views_path)
-    check_output(out_dir, overwrite, folder=True, inputs=viewset.files())
+    check_output(out_dir, overwrite, folder=True, inputs=viewset.files(), command="reconstruct")
     result = reconstruct_viewset(viewset, opt, progress=progress)
     truth = truth_of(viewset)
     with atomic_dir(out_dir, overwrite, command="reconstruct") as tmp:
@@ -280,7 +282,7 @@ def run_fit(cloud_path, output, views_path=None, options=None, overwrite=False, 
     """
     opt = options or ReconstructOptions()
     surf = surface or SurfaceFitOptions()
-    check_output(output, overwrite, inputs=[cloud_path, views_path])
+    check_output(output, overwrite, inputs=[cloud_path, views_path], command="fit", writes=SUPERQUADRIC_OUTPUT)
     say = _Progress(progress)
     points, meta, ply_views = read_cloud(cloud_path)
     say(f"read {len(points)} points from {cloud_path}")
@@ -288,7 +290,7 @@ def run_fit(cloud_path, output, views_path=None, options=None, overwrite=False, 
     kind, why = cloud_kind(surf.cloud, meta)
     viewset = read_views(views_path) if views_path is not None else None
     if viewset is not None:
-        check_output(output, overwrite, inputs=viewset.files())
+        check_output(output, overwrite, inputs=viewset.files(), command="fit", writes=SUPERQUADRIC_OUTPUT)
     if viewset is not None and meta and viewset.units != units:
         raise ShapesilError(f"{viewset.path}: units {viewset.units!r} differ from the cloud's {units!r} ({cloud_path})")
     masks = [v.load_silhouette() for v in viewset.views] if viewset is not None else None

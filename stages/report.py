@@ -1170,7 +1170,7 @@ def run_report(run_dir, out_dir, views=None, truth=None, overwrite=False, pages=
     out_dir = Path(out_dir)
     if not run_dir.is_dir():
         raise ShapesilError(f"{run_dir}: no such folder")
-    check_output(out_dir, overwrite, folder=True,
+    check_output(out_dir, overwrite, folder=True, command="report",
                  inputs=[run_dir / n for n in ("superquadric.json", "summary.json", "cloud.ply")] + [views, truth])
     if (run_dir / "summary.json").is_file() and not (run_dir / "superquadric.json").is_file():
         if views is not None or truth is not None:

@@ -912,7 +912,8 @@ def run_segment(views_path, out_dir, options=None, overwrite=False, progress=Non
     viewset = read_views(views_path)
     if not viewset.views:
         raise ShapesilError(f"{viewset.path}: has no views")
-    check_output(out_dir, overwrite, folder=True, inputs=viewset.files() + ([background] if background else []))
+    check_output(out_dir, overwrite, folder=True, inputs=viewset.files() + ([background] if background else []),
+                 command="segment")
     images = []
     for v in viewset.views:
         if v.image is None:

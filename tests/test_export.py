@@ -268,11 +268,30 @@ def test_cli_refuses_to_overwrite(tmp_path, sq_json):
     runner = CliRunner()
     res = runner.invoke(cli, ["export", str(sq_json), "-o", str(out)])
     assert res.exit_code == 1
-    assert "obj_mesh.stl: already exists (use --overwrite" in res.stderr
+    assert "obj_mesh.stl: already exists and shapesil did not write it" in res.stderr
     assert mesh_file.read_text() == "keep me" and not out.exists()
-    res = runner.invoke(cli, ["export", str(sq_json), "-o", str(out), "--overwrite"])
+    res = runner.invoke(cli, ["export", str(sq_json), "-o", str(out), "--overwrite"])  # not shapesil's: kept
+    assert res.exit_code == 1 and "--overwrite replaces only files shapesil wrote" in res.stderr
+    assert mesh_file.read_text() == "keep me" and not out.exists()
+    mesh_file.unlink()
+    assert runner.invoke(cli, ["export", str(sq_json), "-o", str(out)]).exit_code == 0
+    res = runner.invoke(cli, ["export", str(sq_json), "-o", str(out)])
+    assert res.exit_code == 1 and "obj.urdf: already exists (use --overwrite" in res.stderr
+    res = runner.invoke(cli, ["export", str(sq_json), "-o", str(out), "--overwrite"])  # its own: replaced
     assert res.exit_code == 0, res.output
     assert trimesh.load(str(mesh_file), force="mesh").is_watertight
+
+
+@pytest.mark.parametrize("ext", [".ply", ".stl", ".obj", ".glb"])
+def test_every_mesh_says_shapesil_wrote_it_and_still_loads(tmp_path, sq_json, ext):
+    from stages.formats.fileformats import written_kind
+
+    out = tmp_path / f"m{ext}"
+    assert CliRunner().invoke(cli, ["export", str(sq_json), "-o", str(out)]).exit_code == 0
+    assert written_kind(out) == "mesh"
+    assert trimesh.load(str(out), force="mesh").is_watertight
+    res = CliRunner().invoke(cli, ["export", str(sq_json), "-o", str(out), "--overwrite"])
+    assert res.exit_code == 0, res.output
 
 
 def test_help_has_example():

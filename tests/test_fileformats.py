@@ -109,7 +109,8 @@ def test_ascii_ply_with_extra_properties(tmp_path):
     (lambda p: p.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 10\nproperty float x\n"
                              b"property float y\nproperty float z\nend_header\n" + b"\0" * 12), "truncated PLY"),
     (lambda p: write_ply(p, np.zeros((5, 3))), "has 5 points, need at least 20"),
-    (lambda p: write_ply(p, np.vstack([np.zeros((30, 3)), [[np.nan, 0, 0]]])), "NaN or infinite"),
+    (lambda p: write_ply(p, np.vstack([np.zeros((19, 3)), [[np.nan, 0, 0]] * 5])),
+     "has 19 points after dropping 5 with NaN or infinite coordinates, need at least 20"),
     (lambda p: p.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header\n1\n"), "no 'y' property"),
 ])
 def test_bad_ply_files(tmp_path, make, message):

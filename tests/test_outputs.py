@@ -141,7 +141,10 @@ def test_a_folder_of_someone_elses_files_is_never_written_into(cap, tmp_path):
     docs = tmp_path / "Documents"
     docs.mkdir()
     (docs / "thesis.docx").write_text("years of work")
-    failed(run("reconstruct", cap, "-o", docs), "already exists and is not empty")
+    # the first answer is the last: no hint to --overwrite that --overwrite would then refuse
+    r = run("reconstruct", cap, "-o", docs)
+    failed(r, "holds files shapesil did not write (thesis.docx); choose a new or empty folder")
+    assert "--overwrite" not in r.output
     failed(run("reconstruct", cap, "-o", docs, "--overwrite"), "holds files shapesil did not write")
     assert sorted(os.listdir(docs)) == ["thesis.docx"]
     empty = tmp_path / "empty"
@@ -208,3 +211,69 @@ def test_stale_temporaries_of_a_killed_run_are_cleaned(cap, tmp_path):
     assert run("reconstruct", cap, "-o", tmp_path / "out", "-q").exit_code == 0
     assert not stale.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "p"]
+
+
+# --- one overwrite rule, everywhere ------------------------------------------------------------
+
+@pytest.fixture
+def rec(cap, tmp_path):
+    """A reconstruct output folder (cloud.ply, superquadric.json, its manifest)."""
+    out = tmp_path / "rec"
+    assert run("reconstruct", cap, "-o", out, "-q", "--no-refine").exit_code == 0
+    return out
+
+
+def test_overwrite_replaces_a_single_file_only_when_shapesil_wrote_it_as_this_commands_kind(rec, tmp_path):
+    notes = tmp_path / "notes.txt"
+    notes.write_text("my notes")
+    failed(run("fit", rec / "cloud.ply", "-o", notes, "--overwrite"),
+           "this command writes a superquadric file (.json); a name ending in '.txt' would say otherwise")
+    mine = tmp_path / "mine.json"
+    mine.write_text('{"mine": true}')
+    failed(run("fit", rec / "cloud.ply", "-o", mine, "--overwrite"), "shapesil did not write it")
+    assert notes.read_text() == "my notes" and mine.read_text() == '{"mine": true}'
+    before = tree(rec)
+    failed(run("export", rec / "superquadric.json", "-o", rec / "cloud.ply", "--overwrite"),
+           "is a shapesil cloud file, not the mesh file this command writes")
+    failed(run("fit", rec / "cloud.ply", "-o", rec / "superquadric.json", "--overwrite"),
+           "shapesil reconstruct wrote it (its folder's manifest says so)")
+    assert tree(rec) == before
+    own = tmp_path / "sq.json"
+    assert run("fit", rec / "cloud.ply", "-o", own, "-q").exit_code == 0
+    assert run("fit", rec / "cloud.ply", "-o", own, "-q", "--overwrite").exit_code == 0  # its own: replaced
+
+
+def test_a_folder_another_command_wrote_is_not_this_commands_to_overwrite(rec):
+    before = tree(rec)
+    r = run("simulate", PROJECT / "sample_data" / "box.scene.json", "-o", rec, "--overwrite")
+    failed(r, "holds the output of shapesil reconstruct, which this command (simulate) does not replace")
+    r = run("simulate", PROJECT / "sample_data" / "box.scene.json", "-o", rec)
+    failed(r, "holds the output of shapesil reconstruct")
+    assert "--overwrite" not in r.output.split("Error:")[-1]
+    assert tree(rec) == before
+
+
+def test_make_sample_data_rerenders_the_shipped_samples(tmp_path):
+    shutil.copytree(PROJECT / "sample_data", tmp_path / "sample_data")
+    before = tree(tmp_path / "sample_data" / "box")
+    r = run("-q", "simulate", tmp_path / "sample_data" / "box.scene.json", "-o", tmp_path / "sample_data" / "box",
+            "--overwrite")
+    assert r.exit_code == 0, r.output
+    assert tree(tmp_path / "sample_data" / "box") == before  # the same render, the same manifest
+
+
+def test_after_make_demo_the_first_help_example_is_not_a_dead_end(cap, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert run("-q", "reconstruct", cap, "-o", "out/demo", "--overwrite").exit_code == 0  # make demo
+    r = run("reconstruct", cap / "views.json", "-o", "out/")
+    failed(r, "use --overwrite")
+    r = run("-q", "reconstruct", cap / "views.json", "-o", "out/", "--overwrite")  # the hint works
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "out" / "superquadric.json").is_file() and (tmp_path / "out" / "demo" / "cloud.ply").is_file()
+
+
+def test_batch_output_inside_its_input_is_refused(cap, tmp_path):
+    caps = cap.parent
+    failed(run("batch", caps, "-o", caps / "results"), "lies inside the input folder")
+    failed(run("batch", caps, "-o", caps), "is the folder this batch reads (ROOT)")
+    assert not (caps / "results").exists()

@@ -191,19 +191,59 @@ def _within(inner, outer):
         return False
 
 
-def is_shapesil_file(path):
-    """Did shapesil write this file? (a JSON with a shapesil format, or a PLY with its comment)"""
+# What a shapesil mesh carries so that it can be told apart (export writes it; written_kind reads it).
+MESH_MARK = "shapesil mesh"
+
+
+def written_kind(path):
+    """What shapesil wrote at ``path``, from the file itself: a JSON format's kind (``"superquadric"``,
+    ``"views"``, ...), ``"cloud"`` (a PLY with shapesil's header comment), ``"mesh"`` (an export's
+    PLY/STL/OBJ/GLB), ``"urdf"``, ``"moveit"`` (grasp's MoveIt file); None for a file shapesil did
+    not write (or cannot read)."""
     path = Path(path)
     try:
         with open(path, "rb") as f:
             head = f.read(4096)
     except OSError:
-        return False
+        return None
+    mark = MESH_MARK.encode()
     if head.startswith(b"ply"):
-        return b"\ncomment shapesil" in head
-    if path.suffix == ".json":
-        return re.search(rb'"format"\s*:\s*"shapesil\.', head) is not None
-    return False
+        if b"\ncomment " + mark in head:
+            return "mesh"
+        return "cloud" if b"\ncomment shapesil" in head else None
+    if head.startswith(mark) or head.startswith(b"# " + mark):  # STL header, OBJ comment
+        return "mesh"
+    if head.startswith(b"glTF"):
+        return "mesh" if mark in head else None
+    if b"<!-- shapesil export" in head[:400]:
+        return "urdf"
+    if head.startswith(b"# moveit_msgs/Grasp messages from shapesil grasp") or \
+            re.match(rb'\{\s*"grasps"\s*:\s*\[\s*\{\s*"id"\s*:\s*"shapesil_', head):
+        return "moveit"
+    m = re.search(rb'"format"\s*:\s*"shapesil\.([a-z_]+)/', head)
+    return m.group(1).decode() if m else None
+
+
+def is_shapesil_file(path):
+    """Did shapesil write this file? (its content says so: see ``written_kind``)"""
+    return written_kind(path) is not None
+
+
+def manifest_owner(path):
+    """The command the manifest of ``path``'s folder says wrote ``path`` (None if no manifest names it)."""
+    path = Path(path)
+    for folder in [path.parent] + list(path.parent.parents)[:3]:
+        written = read_manifest(folder)
+        try:
+            name = path.resolve().relative_to(folder.resolve()).as_posix()
+        except ValueError:
+            continue
+        for command, files in written.items():
+            if name in files:
+                return command
+        if written:
+            return None
+    return None
 
 
 def read_manifest(folder):
@@ -219,12 +259,16 @@ def read_manifest(folder):
 
 
 def is_shapesil_output(folder):
-    """A folder shapesil wrote into: it has a manifest or a top-level file shapesil wrote."""
+    """A folder shapesil wrote into: it has a manifest, a top-level file shapesil wrote, or only
+    shapesil output folders in it (``out/`` after ``make demo`` wrote ``out/demo/``)."""
     folder = Path(folder)
     if (folder / MANIFEST_NAME).is_file():
         return True
     try:
-        return any(e.is_file() and is_shapesil_file(e) for e in folder.iterdir())
+        entries = [e for e in folder.iterdir() if _TMP_TAG not in e.name]
+        if any(e.is_file() and is_shapesil_file(e) for e in entries):
+            return True
+        return bool(entries) and all(e.is_dir() and (e / MANIFEST_NAME).is_file() for e in entries)
     except OSError:
         return False
 
@@ -245,7 +289,7 @@ def check_not_input(path, inputs=(), input_folders=(), folder=False):
             raise ShapesilError(f"{path}: lies inside the input folder {d}; choose an output {what} outside it")
 
 
-def check_output(path, overwrite=False, folder=False, inputs=(), input_folders=()):
+def check_output(path, overwrite=False, folder=False, inputs=(), input_folders=(), command=None, writes=None):
     """Refuse an unsafe output before any work is done (nothing is touched here).
 
     path : the output (a file, or a folder when ``folder``)
@@ -253,9 +297,16 @@ def check_output(path, overwrite=False, folder=False, inputs=(), input_folders=(
         them nor hold one of them
     input_folders : folders the command reads as a whole; the output may not lie
         inside one either
-    An existing file output needs ``overwrite``; so does a non-empty folder output,
-    which must moreover be a shapesil output (``is_shapesil_output``): a folder of
-    someone else's files is never written into. Returns ``Path(path)``.
+    command : the command writing (a folder's manifest, or a file's, names who wrote what)
+    writes : for a file output, (kind, suffixes): what the command writes there (``written_kind``'s
+        names) and the file name endings that fit it
+    One overwrite rule: an existing output needs ``overwrite``, and even then is replaced only when
+    shapesil wrote it, as this command's own: a file whose content is of the kind the command
+    writes (and that the folder's manifest does not give to another command); a folder that is a
+    shapesil output (``is_shapesil_output``) and, when it has a manifest, one this command wrote
+    into. A file name whose suffix does not fit what is written is refused. Every refusal says
+    what would work, and never suggests --overwrite where --overwrite would be refused too.
+    Returns ``Path(path)``.
     """
     path = Path(path)
     check_not_input(path, inputs, input_folders, folder)
@@ -271,18 +322,41 @@ def check_output(path, overwrite=False, folder=False, inputs=(), input_folders=(
             except OSError as exc:
                 raise _os_error(path, exc, "read") from None
             if entries:
+                if not is_shapesil_output(path):
+                    names = ", ".join(sorted(e.name + ("/" if e.is_dir() else "") for e in entries)[:3])
+                    raise ShapesilError(f"{path}: holds files shapesil did not write ({names}); choose a new or "
+                                        "empty folder")
+                owners = sorted(read_manifest(path))
+                if command is not None and owners and command not in owners:
+                    raise ShapesilError(f"{path}: holds the output of shapesil {', '.join(owners)}, which this "
+                                        f"command ({command}) does not replace; choose a new or empty folder")
                 if not overwrite:
                     raise ShapesilError(f"{path}: already exists and is not empty (use --overwrite to replace "
                                         "the files this command writes there; nothing else is touched)")
-                if not is_shapesil_output(path):
-                    raise ShapesilError(f"{path}: holds files shapesil did not write; choose a new or empty folder")
             if not os.access(path, os.W_OK | os.X_OK):
                 raise ShapesilError(f"{path}: cannot write (permission denied)")
     else:
         if path.is_dir():
             raise ShapesilError(f"{path}: is a folder; give a file name")
-        if path.exists() and not overwrite:
-            raise ShapesilError(f"{path}: already exists (use --overwrite to replace it)")
+        kind, suffixes = writes if writes is not None else (None, ())
+        if suffixes and path.suffix.lower() not in suffixes:
+            raise ShapesilError(f"{path}: this command writes a {kind} file ({' or '.join(suffixes)}); a name "
+                                f"ending in {path.suffix or '(no suffix)'!r} would say otherwise: choose a "
+                                f"{suffixes[0]} name")
+        if path.exists():
+            found = written_kind(path)
+            owner = manifest_owner(path)
+            if found is None:
+                raise ShapesilError(f"{path}: already exists and shapesil did not write it; --overwrite replaces "
+                                    "only files shapesil wrote: move it away or choose another name")
+            if kind is not None and found != kind:
+                raise ShapesilError(f"{path}: already exists and is a shapesil {found} file, not the {kind} file "
+                                    "this command writes: choose another name")
+            if owner is not None and command is not None and owner != command:
+                raise ShapesilError(f"{path}: shapesil {owner} wrote it (its folder's manifest says so), not this "
+                                    f"command ({command}): choose another name")
+            if not overwrite:
+                raise ShapesilError(f"{path}: already exists (use --overwrite to replace it)")
     target = path if path.is_dir() else (path.parent if path.parent.exists() else anc)
     if target is not None and target.is_dir() and not os.access(target, os.W_OK | os.X_OK):
         raise ShapesilError(f"{path}: cannot write there ({target}: permission denied)")
@@ -310,7 +384,7 @@ def atomic_dir(path, overwrite=False, command="shapesil", prune="command"):
     complete, and a namesake that shapesil did not write is never replaced.
     """
     path = Path(path)
-    check_output(path, overwrite, folder=True)
+    check_output(path, overwrite, folder=True, command=command)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         clean_stale_temporaries(path.parent, path.name)

@@ -673,7 +673,7 @@ def run_recorded_capture(rec, out_dir, overwrite=False, report=None):
 
     report = report or (lambda msg: None)
     out_dir = Path(out_dir)
-    check_output(out_dir, overwrite, folder=True, input_folders=[rec.folder],
+    check_output(out_dir, overwrite, folder=True, input_folders=[rec.folder], command="capture",
                  inputs=[rec.poses_file, rec.intrinsics, rec.handeye, rec.select, rec.images])
     viewset, info = views_from_dir(rec)
     with atomic_dir(out_dir, overwrite, command="capture") as tmp:

@@ -837,7 +837,8 @@ def run_sim_hardware(scene_path, calibration_dir, host="127.0.0.1", robot_port=N
                    check_rigid(doc["world_from_base"], f"{handeye_path}: world_from_base") if "world_from_base" in doc else None)
     calibration_dir = Path(calibration_dir)
     for name in ("camera.json", "handeye.json", "truth.json"):
-        check_output(calibration_dir / name, overwrite, inputs=[scene_path, handeye_path])
+        check_output(calibration_dir / name, overwrite, inputs=[scene_path, handeye_path], command="sim-hardware",
+                     writes=(name.split(".")[0], (".json",)))
     if robot_port is None:
         robot_port = PORTS[protocol]
     _check_can_listen(host)

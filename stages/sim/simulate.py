@@ -292,7 +292,8 @@ def simulate_capture(scene, out_dir, overwrite=False, progress=None):
 def run_simulate(scene_path, out_dir, overwrite=False, progress=None):
     """File-level entry: read SCENE.json, write the capture folder."""
     scene = read_scene(scene_path)
-    check_output(out_dir, overwrite, folder=True, inputs=[scene_path] + scene_files(scene.doc, scene_path))
+    check_output(out_dir, overwrite, folder=True, inputs=[scene_path] + scene_files(scene.doc, scene_path),
+                 command="simulate")
     return simulate_capture(scene, out_dir, overwrite, progress)
 
 
