@@ -230,7 +230,8 @@ def process_dataset(task):
         from stages.reconstruct import run_reconstruct
 
         opts = options.resolved()
-        doc = run_reconstruct(views, out_dir, opts.reconstruct, overwrite=True)
+        # a dataset's folder is the batch's: its reconstruct may replace what the batch wrote there
+        doc = run_reconstruct(views, out_dir, opts.reconstruct, overwrite=True, replaces=("batch",))
         times = {k: float(v) for k, v in ((doc.get("fit") or {}).get("time_s") or {}).items() if isinstance(v, (int, float))}
         evaluation = None
         if truth is not None and opts.evaluate:
@@ -243,7 +244,7 @@ def process_dataset(task):
             times["evaluate"] = time.perf_counter() - t0
         times["total"] = time.perf_counter() - t_start
         row = _rowify(name, "ok", out_rel, views_rel, truth_rel, doc, evaluation, times)
-        with atomic_dir(out_dir, overwrite=True, command="batch") as tmp:  # also drops an old error.log
+        with atomic_dir(out_dir, overwrite=True, command="batch", replaces=("reconstruct",)) as tmp:  # also drops an old error.log
             if evaluation is not None:
                 write_json(tmp / "evaluation.json", evaluation)
             write_json(tmp / "run.json", {"format": RUN_FORMAT, "status": "ok", "inputs_sha256": in_hash,
@@ -260,7 +261,7 @@ def process_dataset(task):
         row = _rowify(name, "failed", out_rel, views_rel, truth_rel, times=times, error=message,
                       log_rel=rel(out_dir / "error.log", results))
         try:  # the dataset's folder then holds only the error: no stale results beside it
-            with atomic_dir(out_dir, overwrite=True, command="batch", prune="shapesil") as tmp:
+            with atomic_dir(out_dir, overwrite=True, command="batch", prune="shapesil", replaces=("reconstruct",)) as tmp:
                 (tmp / "error.log").write_text(
                     f"dataset: {name}\nviews: {views}\nerror: {message}\n\n" + traceback.format_exc(), encoding="utf-8")
                 write_json(tmp / "run.json", {"format": RUN_FORMAT, "status": "failed", "error": message,

@@ -58,15 +58,18 @@ class CarveOptions:
                              min=0, max=20)
     tolerance_px: float | None = option(None, "Carve: a point is cut only when it lies outside a silhouette by more "
                                         "than this many pixels (calibration error) [default: what the capture's "
-                                        "calibration says a pose error moves a silhouette by, else 1].",
+                                        "calibration says a pose error moves a silhouette by, else 1 for segmented "
+                                        "silhouettes and 0 for given ones].",
                                         kind="float", min=0.0, max=1000.0)
     misses: int | None = option(None, "Carve: views that may disagree: a point is cut only when more than this many "
-                                "views put it outside their silhouette [default: one per six views, so 0 for up to "
-                                "five views; a ring of 16 photographs tolerates 2 that lose a shadowed part].",
+                                "views put it outside their silhouette [default: for segmented silhouettes one per "
+                                "six views, so 0 for up to five views and 2 for a ring of 16 photographs that lose a "
+                                "shadowed part; 0 for given ones].",
                                 kind="int", min=0, max=1000)
-    extremes: int = option(3, "Carve: rounds of extra rays around the hull's local extremes, so thin parts' tips "
-                           "are reached (each halves the spacing; 0: off; not needed above 50000 points).",
-                           min=0, max=10)
+    extremes: int | None = option(None, "Carve: rounds of extra rays around the hull's local extremes, so thin parts' "
+                                  "tips are reached (each halves the spacing; 0: off; not needed above 50000 points) "
+                                  "[default: 3 for segmented silhouettes, 0 for given ones].",
+                                  kind="int", min=0, max=10)
     depth_prior: float = option(3.0, "Carve: where the views leave the hull open (two views, or all from nearly one "
                                 "direction), it is closed at this many times the largest silhouette radius from the "
                                 "centre (or before the nearest camera).", min=1.0, max=100.0)
@@ -350,20 +353,27 @@ def _extreme_rays(dirs, ext, count, spacing):
     return new / np.linalg.norm(new, axis=1, keepdims=True)
 
 
-def carve_outlines(outlines, poses, options=None, plane=None, tolerance_px=None, progress=None):
+def carve_outlines(outlines, poses, options=None, plane=None, tolerance_px=None, progress=None, exact=False):
     """The carve itself, on prepared outlines: returns (points (N, 3), info dict).
 
     ``plane`` ((4,) [nx, ny, nz, d], the object on the +n side) cuts every ray
-    at the plane; ``tolerance_px`` (default: ``options.tolerance_px``, else 1)
-    grows every silhouette by that many pixels before carving (calibration
-    error); ``options.misses`` views may disagree with a point before it is cut.
+    at the plane; ``tolerance_px`` (default: ``options.tolerance_px``, else what
+    the caller knows of the calibration, else 1) grows every silhouette by that
+    many pixels before carving (calibration error); ``options.misses`` views may
+    disagree with a point before it is cut. ``exact``: the silhouettes were given,
+    not segmented; unless the options or the calibration say otherwise they are
+    carved tight, as the thesis does (no tolerance, no misses, no extra rays: the
+    tolerance costs a thesis fit on exact silhouettes about 0.03 of IoU, see
+    docs/carve.md).
     """
     opt = options or CarveOptions()
     if len(outlines) < 2:
         raise ShapesilError(f"carving needs at least two views with silhouettes, got {len(outlines)}")
-    tol = opt.tolerance_px if opt.tolerance_px is not None else (tolerance_px if tolerance_px is not None else 1.0)
-    misses = opt.misses if opt.misses is not None else default_misses(len(outlines))
+    tol = opt.tolerance_px if opt.tolerance_px is not None else (
+        tolerance_px if tolerance_px is not None else (0.0 if exact else 1.0))
+    misses = opt.misses if opt.misses is not None else (0 if exact else default_misses(len(outlines)))
     misses = min(misses, len(outlines) - 2)  # two views always have to agree
+    extremes = opt.extremes if opt.extremes is not None else (0 if exact else 3)
     centre, radius, radii = bounding_sphere(outlines, poses, opt.radius_factor)
     warnings = []
     if plane is not None:
@@ -382,7 +392,7 @@ def carve_outlines(outlines, poses, options=None, plane=None, tolerance_px=None,
         radius = cap
     cams = [invert(T) for T in poses]
     tables = view_tables(outlines, cams, centre, opt.polar_bins, tol)
-    n_main, per_round = extreme_budget(opt.points, opt.extremes)
+    n_main, per_round = extreme_budget(opt.points, extremes)
     dirs = fibonacci_sphere(n_main)
     limit = plane_limit(centre, dirs, plane) if plane is not None else None
     growth = 0
@@ -403,7 +413,7 @@ def carve_outlines(outlines, poses, options=None, plane=None, tolerance_px=None,
     added = 0
     if per_round:
         spacing = math.sqrt(4 * math.pi / len(dirs))
-        for _ in range(opt.extremes):
+        for _ in range(extremes):
             new = _extreme_rays(dirs, np.where(open_, -np.inf, ext), per_round, spacing)
             if len(new) == 0:
                 break
@@ -436,6 +446,8 @@ def carve_outlines(outlines, poses, options=None, plane=None, tolerance_px=None,
         "extreme_rays": int(added),
         "tolerance_px": float(tol),
         "misses": int(misses),
+        "extremes": int(extremes),
+        "silhouettes": "given: carved tight" if exact else "segmented: carved with tolerance",
         "support_plane": None if plane is None else [float(v) for v in plane],
         "views": [o.name for o in outlines],
         "border_views": [o.name for o in outlines if o.touches_border],
@@ -465,14 +477,23 @@ def prepare_outlines(viewset, options=None, masks=None):
     return outlines, poses, warnings
 
 
-def carve_viewset(viewset, options=None, masks=None, support_plane=None, progress=None):
+def silhouettes_given(viewset, masks=None):
+    """Were the silhouettes given (exact, e.g. rendered) rather than segmented? True when they are read
+    from a views.json that no segmentation wrote (no ``segment`` record); masks handed over in memory
+    are of unknown origin, so not."""
+    return masks is None and "segment" not in viewset.extra and all(v.silhouette is not None for v in viewset.views)
+
+
+def carve_viewset(viewset, options=None, masks=None, support_plane=None, progress=None, exact=None):
     """Carve from a ViewSet (silhouettes loaded from disk unless ``masks`` given); the
-    support plane is ``support_plane`` or else the view set's own."""
+    support plane is ``support_plane`` or else the view set's own. ``exact`` (default:
+    ``silhouettes_given``): carve tight (see ``carve_outlines``)."""
     t0 = time.perf_counter()
+    exact = silhouettes_given(viewset, masks) if exact is None else exact
     outlines, poses, warnings = prepare_outlines(viewset, options, masks)
     t1 = time.perf_counter()
     plane = support_plane if support_plane is not None else viewset.support_plane
-    points, info = carve_outlines(outlines, poses, options, plane=plane, progress=progress)
+    points, info = carve_outlines(outlines, poses, options, plane=plane, progress=progress, exact=exact)
     info["warnings"] = warnings + info["warnings"]
     info["units"] = viewset.units
     info["time_s"] = {"outlines": t1 - t0, "carve": time.perf_counter() - t1}
@@ -500,10 +521,10 @@ def run_carve(views_path, output, options=None, overwrite=False, support_plane=N
 
 
 def log_carve(info, n, seconds):
-    log.info("carve: %d points from %d views (%s), bounding sphere radius %.4g%s, silhouettes grown by %.3g px, "
+    log.info("carve: %d points from %d views (%s), bounding sphere radius %.4g%s, %s: silhouettes grown by %.3g px, "
              "%d view(s) may disagree%s, %.1f ms", n, len(info["views"]), ", ".join(info["views"]), info["sphere_radius"],
              f" after {info['sphere_growths']} growth(s)" if info.get("sphere_growths") else "",
-             info.get("tolerance_px", 0.0), info.get("misses", 0),
+             info.get("silhouettes", "silhouettes"), info.get("tolerance_px", 0.0), info.get("misses", 0),
              ", cut at the support plane" if info.get("support_plane") else "", 1000 * seconds)
     log.debug("carve: sphere centre %s, view radii %s, %d points never shrunk", info["sphere_centre"],
               info.get("view_radii"), info.get("unshrunk_points", 0))

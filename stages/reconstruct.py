@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from stages.carve import CarveOptions, StepProgress, carve_outlines, cloud_comment, log_carve, prepare_outlines
+from stages.carve import (CarveOptions, StepProgress, carve_outlines, cloud_comment, log_carve, prepare_outlines,
+                          silhouettes_given)
 from stages.confidence import quality_block, quality_warnings
 from stages.errors import ShapesilError
 from stages.fit import FitOptions, fit_points, log_fit
@@ -157,17 +158,22 @@ def refine_on_views(x_thesis, masks, views, opt, plane=None, calibration=None, p
     return x, refine_info, quality, warnings, t
 
 
-def reconstruct_viewset(viewset, options=None, masks=None, progress=None):
+def reconstruct_viewset(viewset, options=None, masks=None, progress=None, exact=None):
     """The whole chain in memory; returns a ReconstructResult.
 
     ``progress``, if given, is called as ``progress(step, i, n, label)`` during
-    steps that run longer than a second (segment, carve, refine)."""
+    steps that run longer than a second (segment, carve, refine). ``exact``: the
+    silhouettes are given, not segmented, so the carve is tight (default:
+    ``carve.silhouettes_given``: read from a views.json no segmentation wrote)."""
     opt = options or ReconstructOptions()
     t = {}
     t0 = time.perf_counter()
     segmented, seg_warnings = False, []
+    if exact is None:
+        exact = silhouettes_given(viewset, masks)
     if masks is None:
         masks, segmented, seg_warnings = _masks_for(viewset, opt, progress)
+    exact = exact and not segmented
     t["load_or_segment"] = time.perf_counter() - t0
     if len(masks) < 2:
         raise ShapesilError(f"{viewset.path or 'views'}: need at least two views with silhouettes, got {len(masks)}")
@@ -178,7 +184,7 @@ def reconstruct_viewset(viewset, options=None, masks=None, progress=None):
     warnings = seg_warnings + warnings
     points, carve_info = carve_outlines(outlines, poses, opt.carve, plane=plane,
                                         tolerance_px=carve_tolerance(calibration, viewset.views),
-                                        progress=StepProgress(progress, "carve"))
+                                        progress=StepProgress(progress, "carve"), exact=exact)
     warnings += carve_info.pop("warnings")
     t["carve"] = time.perf_counter() - t1
     log_carve(carve_info, len(points), t["carve"])
@@ -220,15 +226,15 @@ def fit_block(result, options, views_ref=None):
     return block
 
 
-def run_reconstruct(views_path, out_dir, options=None, overwrite=False, progress=None):
+def run_reconstruct(views_path, out_dir, options=None, overwrite=False, progress=None, replaces=()):
     """views.json -> OUT_DIR/{cloud.ply, superquadric.json}; returns the superquadric document."""
     opt = options or ReconstructOptions()
     out_dir = Path(out_dir)
     viewset = read_views(views_path)
-    check_output(out_dir, overwrite, folder=True, inputs=viewset.files(), command="reconstruct")
+    check_output(out_dir, overwrite, folder=True, inputs=viewset.files(), command="reconstruct", replaces=replaces)
     result = reconstruct_viewset(viewset, opt, progress=progress)
     truth = truth_of(viewset)
-    with atomic_dir(out_dir, overwrite, command="reconstruct") as tmp:
+    with atomic_dir(out_dir, overwrite, command="reconstruct", replaces=replaces) as tmp:
         views_file = viewset.path
         if result.masks is not None:  # segmented here: keep the silhouettes beside the result
             from stages.segment import mask_filenames

@@ -1,4 +1,6 @@
 
+import json
+
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -9,6 +11,7 @@ from stages.carve import CarveOptions, carve_viewset, fibonacci_sphere
 from stages.errors import ShapesilError
 from stages.formats.fileformats import read_cloud
 from stages.sim.scene_suite import hardware_like, thesis_table1
+from stages.sim.simulate import scene_from_dict, simulate_capture
 
 
 def inside_fraction(solid, pts, margin=0.01):
@@ -235,3 +238,31 @@ def test_close_narrow_views_give_a_bounded_hull_and_say_so():
     assert info["sphere_radius"] <= 3.0 * max(info["view_radii"]) + 1e-9
     assert any("leave the hull open" in w for w in info["warnings"])
     assert inside_fraction(sc.solid, pts) < 0.01
+
+
+def test_given_silhouettes_carve_tight_and_segmented_ones_with_tolerance(tmp_path):
+    """Silhouettes a views.json gives (no segmentation wrote them) are carved as the thesis does: no
+    tolerance, no misses, no extra rays; a segmented capture keeps the tolerant defaults."""
+    cap = tmp_path / "cap"
+    simulate_capture(scene_from_dict(thesis_table1("cube", camera={"width": 320, "height": 240, "fov_deg": 50})), cap)
+    r = CliRunner().invoke(cli, ["carve", str(cap), "-o", str(tmp_path / "given.ply")])
+    assert r.exit_code == 0, r.output
+    _, meta = read_ply_meta(tmp_path / "given.ply")
+    assert (meta["tolerance_px"], meta["misses"], meta["extremes"]) == (0.0, 0, 0)
+    assert meta["silhouettes"] == "given: carved tight"
+    doc = json.loads((cap / "views.json").read_text())
+    doc["segment"] = {"method": "auto", "options": {}, "source": "views.json"}  # as segment writes it
+    (cap / "views.json").write_text(json.dumps(doc))
+    r = CliRunner().invoke(cli, ["carve", str(cap), "-o", str(tmp_path / "seg.ply")])
+    assert r.exit_code == 0, r.output
+    _, meta = read_ply_meta(tmp_path / "seg.ply")
+    assert (meta["tolerance_px"], meta["extremes"]) == (1.0, 3)
+    r = CliRunner().invoke(cli, ["carve", str(cap), "-o", str(tmp_path / "opt.ply"), "--tolerance-px", "0.5"])
+    assert read_ply_meta(tmp_path / "opt.ply")[1]["tolerance_px"] == 0.5  # an option given wins
+
+
+def read_ply_meta(path):
+    from stages.formats.fileformats import read_cloud
+
+    pts, meta, _ = read_cloud(path)
+    return pts, meta["carve"]

@@ -244,3 +244,20 @@ def test_fit_and_batch_take_the_support_plane(tmp_path):
     out = json.loads((tmp_path / "results" / "cap" / "superquadric.json").read_text())
     assert out["fit"]["support_plane"] == [0, 0, 1, 0]
     assert out["params"]["pz"] - out["params"]["a3"] == pytest.approx(0.0, abs=2e-5)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, vf_at_most, iou_at_least", [("prism", 1.09, 0.915), ("cube", 1.075, 0.925)])
+def test_the_thesis_path_on_given_silhouettes_reproduces_table1(tmp_path, name, vf_at_most, iou_at_least):
+    """reconstruct --no-refine on a simulated capture's exact silhouettes carves tight, as the thesis does:
+    measured v_f prism 1.084, cube 1.069 (thesis Table 1: 1.077-1.092; with the tolerant carve 1.115, 1.110)."""
+    from stages.sim.simulate import scene_from_dict, simulate_capture
+
+    simulate_capture(scene_from_dict(thesis_table1(name)), tmp_path / "cap")
+    r = CliRunner().invoke(cli, ["-q", "reconstruct", str(tmp_path / "cap"), "-o", str(tmp_path / "out"), "--no-refine"])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(cli, ["evaluate", str(tmp_path / "out" / "superquadric.json")])
+    ev = json.loads(r.stdout)
+    print(f"\n{name}: thesis path on given silhouettes v_f = {ev['volume_fraction']:.3f}, IoU = {ev['iou']:.3f}")
+    assert 1.0 < ev["volume_fraction"] <= vf_at_most
+    assert ev["iou"] >= iou_at_least

@@ -289,7 +289,8 @@ def check_not_input(path, inputs=(), input_folders=(), folder=False):
             raise ShapesilError(f"{path}: lies inside the input folder {d}; choose an output {what} outside it")
 
 
-def check_output(path, overwrite=False, folder=False, inputs=(), input_folders=(), command=None, writes=None):
+def check_output(path, overwrite=False, folder=False, inputs=(), input_folders=(), command=None, writes=None,
+                 replaces=()):
     """Refuse an unsafe output before any work is done (nothing is touched here).
 
     path : the output (a file, or a folder when ``folder``)
@@ -298,6 +299,8 @@ def check_output(path, overwrite=False, folder=False, inputs=(), input_folders=(
     input_folders : folders the command reads as a whole; the output may not lie
         inside one either
     command : the command writing (a folder's manifest, or a file's, names who wrote what)
+    replaces : other commands whose folder output this one may replace (batch runs reconstruct in
+        each dataset's folder, then writes its own files beside)
     writes : for a file output, (kind, suffixes): what the command writes there (``written_kind``'s
         names) and the file name endings that fit it
     One overwrite rule: an existing output needs ``overwrite``, and even then is replaced only when
@@ -327,7 +330,7 @@ def check_output(path, overwrite=False, folder=False, inputs=(), input_folders=(
                     raise ShapesilError(f"{path}: holds files shapesil did not write ({names}); choose a new or "
                                         "empty folder")
                 owners = sorted(read_manifest(path))
-                if command is not None and owners and command not in owners:
+                if command is not None and owners and not set(owners) & {command, *replaces}:
                     raise ShapesilError(f"{path}: holds the output of shapesil {', '.join(owners)}, which this "
                                         f"command ({command}) does not replace; choose a new or empty folder")
                 if not overwrite:
@@ -372,7 +375,7 @@ def _files_under(folder):
 
 
 @contextlib.contextmanager
-def atomic_dir(path, overwrite=False, command="shapesil", prune="command"):
+def atomic_dir(path, overwrite=False, command="shapesil", prune="command", replaces=()):
     """Yield a temporary folder; on success put its files into ``path``.
 
     A new (or empty) ``path`` appears complete or not at all. An existing one
@@ -384,7 +387,7 @@ def atomic_dir(path, overwrite=False, command="shapesil", prune="command"):
     complete, and a namesake that shapesil did not write is never replaced.
     """
     path = Path(path)
-    check_output(path, overwrite, folder=True, command=command)
+    check_output(path, overwrite, folder=True, command=command, replaces=replaces)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         clean_stale_temporaries(path.parent, path.name)
