@@ -70,10 +70,23 @@ class CarveOptions:
                                   "tips are reached (each halves the spacing; 0: off; not needed above 50000 points) "
                                   "[default: 3 for segmented silhouettes, 0 for given ones].",
                                   kind="int", min=0, max=10)
+    object: str = option("largest", "Several objects in view: which one to reconstruct: largest (the most "
+                         "volume as the views see it), nearest (to the cameras) or X,Y,Z (the one nearest that "
+                         "point, world frame); a warning says how many were seen and which was taken.",
+                         kind="str", metavar="largest|nearest|X,Y,Z")
     depth_prior: float = option(3.0, "Carve: where the views leave the hull open (two views, or all from nearly one "
                                 "direction), it is closed at this many times the largest silhouette radius from the "
                                 "centre (or before the nearest camera).", min=1.0, max=100.0)
 
+
+
+    def check_given(self, given):
+        """(option, message) for a value the options model cannot check by itself."""
+        try:
+            object_rule(self.object)
+        except ShapesilError as exc:
+            return [("object", str(exc))]
+        return []
 
 @dataclass
 class Outline:
@@ -490,7 +503,13 @@ def carve_viewset(viewset, options=None, masks=None, support_plane=None, progres
     ``silhouettes_given``): carve tight (see ``carve_outlines``)."""
     t0 = time.perf_counter()
     exact = silhouettes_given(viewset, masks) if exact is None else exact
+    opt = options or CarveOptions()
+    if masks is None:
+        masks = [v.load_silhouette() for v in viewset.views]
+    masks, several = choose_object(masks, viewset.views, opt.object, opt.min_blob)
     outlines, poses, warnings = prepare_outlines(viewset, options, masks)
+    if several:
+        warnings.insert(0, several)
     t1 = time.perf_counter()
     plane = support_plane if support_plane is not None else viewset.support_plane
     points, info = carve_outlines(outlines, poses, options, plane=plane, progress=progress, exact=exact)
@@ -528,3 +547,116 @@ def log_carve(info, n, seconds):
              ", cut at the support plane" if info.get("support_plane") else "", 1000 * seconds)
     log.debug("carve: sphere centre %s, view radii %s, %d points never shrunk", info["sphere_centre"],
               info.get("view_radii"), info.get("unshrunk_points", 0))
+
+
+# --- several objects in view ----------------------------------------------------------------
+
+def object_rule(value):
+    """``"largest"``, ``"nearest"`` or a (3,) point from ``"X,Y,Z"``; ShapesilError otherwise."""
+    if value in ("largest", "nearest"):
+        return value
+    try:
+        xyz = np.array([float(v) for v in str(value).split(",")])
+    except ValueError:
+        xyz = np.zeros(0)
+    if xyz.shape != (3,) or not np.all(np.isfinite(xyz)):
+        raise ShapesilError(f"expected largest, nearest or X,Y,Z (three numbers, world frame), got {value!r}")
+    return xyz
+
+
+def _blobs(mask, min_fraction):
+    """[(M,) bool mask per connected part at least ``min_fraction`` of the largest], largest first."""
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if n <= 2:
+        return [mask]
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    order = np.argsort(-areas)
+    return [labels == (k + 1) for k in order if areas[k] >= min_fraction * areas[order[0]]]
+
+
+def _ray(view, blob):
+    """(origin, unit direction) of the ray through a blob's centroid, world frame."""
+    ys, xs = np.nonzero(blob)
+    xy = view.camera.pixels_to_normalized(np.array([[xs.mean(), ys.mean()]], float))
+    d = np.append(np.asarray(xy, float).reshape(-1)[:2], 1.0)
+    T = view.world_from_camera
+    w = T[:3, :3] @ d
+    return T[:3, 3].copy(), w / np.linalg.norm(w)
+
+
+def _meet(rays):
+    """The least-squares meeting point of rays and its RMS distance from them."""
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    for o, d in rays:
+        P = np.eye(3) - np.outer(d, d)
+        A += P
+        b += P @ o
+    x = np.linalg.lstsq(A, b, rcond=None)[0]
+    dist = [np.linalg.norm((np.eye(3) - np.outer(d, d)) @ (x - o)) for o, d in rays]
+    return x, float(np.sqrt(np.mean(np.square(dist))))
+
+
+def find_objects(masks, views, min_fraction=0.05):
+    """The separate objects the silhouettes show: [{"centre": (3,), "blobs": [blob mask per view],
+    "size": volume-like size, "distance": mean distance from the cameras}], one entry per object whose
+    parts in every view meet in 3D (each view's part whose centroid ray passes nearest)."""
+    parts = [_blobs(np.asarray(m, bool), min_fraction) for m in masks]
+    if max(len(p) for p in parts) < 2 or len(masks) < 2:
+        return []
+    rays = [[_ray(v, b) for b in p] for v, p in zip(views, parts)]
+    ref = max(range(len(parts)), key=lambda i: len(parts[i]))
+    found = {}
+    for c in range(len(parts[ref])):
+        chosen = {ref: c}
+        x = None
+        for _ in range(2):  # pick per view the part whose ray passes nearest the current meeting point
+            for j in range(len(parts)):
+                if j == ref:
+                    continue
+                if x is None:  # the first guess: the pairing with the ref ray that meets it best
+                    best = min(range(len(parts[j])), key=lambda d: _meet([rays[ref][c], rays[j][d]])[1])
+                else:
+                    best = min(range(len(parts[j])),
+                               key=lambda d: np.linalg.norm((np.eye(3) - np.outer(rays[j][d][1], rays[j][d][1]))
+                                                            @ (x - rays[j][d][0])))
+                chosen[j] = best
+                x, _ = _meet([rays[i][chosen[i]] for i in sorted(chosen)])
+        key = tuple(chosen[i] for i in range(len(parts)))
+        if key in found:
+            continue
+        x, rms = _meet([rays[i][k] for i, k in enumerate(key)])
+        dists = [float(np.linalg.norm(x - v.world_from_camera[:3, 3])) for v in views]
+        # the part's area in the image at its distance: a length^2 per view; their mean^1.5 ~ a volume
+        areas = [float(parts[i][k].sum()) * (dists[i] / float(views[i].camera.focal)) ** 2 for i, k in enumerate(key)]
+        found[key] = {"centre": x, "blobs": [parts[i][k] for i, k in enumerate(key)], "rms": rms,
+                      "size": float(np.mean(areas)) ** 1.5, "distance": float(np.mean(dists))}
+    return list(found.values())
+
+
+def choose_object(masks, views, rule="largest", min_fraction=0.05):
+    """Keep one object when the silhouettes show several: (masks, warning or None).
+
+    ``rule``: "largest", "nearest" or "X,Y,Z" (see ``CarveOptions.object``). The warning says how
+    many objects were seen, where, which one was taken and by what rule."""
+    how = object_rule(rule)
+    objects = find_objects(masks, views, min_fraction)
+    if len(objects) < 2:
+        return masks, None
+    if isinstance(how, str) and how == "largest":
+        pick = max(objects, key=lambda o: o["size"])
+        why = "--object largest: the most volume as the views see it"
+    elif isinstance(how, str):
+        pick = min(objects, key=lambda o: o["distance"])
+        why = f"--object nearest: {pick['distance']:.3g} from the cameras on average"
+    else:
+        pick = min(objects, key=lambda o: float(np.linalg.norm(o["centre"] - how)))
+        why = f"--object {rule}: the nearest to that point"
+
+    def at(o):
+        return "(" + ", ".join(f"{v:.3g}" for v in o["centre"]) + ")"
+
+    others = ", ".join(at(o) for o in objects if o is not pick)
+    warning = (f"{len(objects)} separate objects are in view; reconstructed the one at {at(pick)} ({why}), "
+               f"not the one(s) at {others}; choose another with --object largest|nearest|X,Y,Z")
+    return [np.asarray(b, bool) for b in pick["blobs"]], warning

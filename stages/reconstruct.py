@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from stages.carve import (CarveOptions, StepProgress, carve_outlines, cloud_comment, log_carve, prepare_outlines,
-                          silhouettes_given)
+from stages.carve import (CarveOptions, StepProgress, carve_outlines, choose_object, cloud_comment, log_carve,
+                          prepare_outlines, silhouettes_given)
 from stages.confidence import quality_block, quality_warnings
 from stages.errors import ShapesilError
 from stages.fit import FitOptions, fit_points, log_fit
@@ -180,6 +180,9 @@ def reconstruct_viewset(viewset, options=None, masks=None, progress=None, exact=
     plane = support_plane_of(viewset, opt)
     calibration = calibration_of(viewset)
     t1 = time.perf_counter()
+    masks, several = choose_object(masks, viewset.views, opt.carve.object, opt.carve.min_blob)
+    if several:
+        seg_warnings = [several] + seg_warnings
     outlines, poses, warnings = prepare_outlines(viewset, opt.carve, masks)
     warnings = seg_warnings + warnings
     points, carve_info = carve_outlines(outlines, poses, opt.carve, plane=plane,

@@ -261,3 +261,52 @@ def test_the_thesis_path_on_given_silhouettes_reproduces_table1(tmp_path, name, 
     print(f"\n{name}: thesis path on given silhouettes v_f = {ev['volume_fraction']:.3f}, IoU = {ev['iou']:.3f}")
     assert 1.0 < ev["volume_fraction"] <= vf_at_most
     assert ev["iou"] >= iou_at_least
+
+
+@pytest.fixture(scope="module")
+def ball_and_block(tmp_path_factory):
+    """A ball and a block half a metre apart, three views, the cameras nearer the ball."""
+    from stages.sim.simulate import scene_from_dict, simulate_capture
+
+    doc = {"format": "shapesil.scene/1", "units": "m",
+           "object": {"type": "union", "parts": [
+               {"type": "sphere", "radius": 0.04, "pose": {"position": [0.25, 0.0, 0.04]}},
+               {"type": "box", "size": [0.08, 0.06, 0.1],
+                "pose": {"position": [-0.25, 0.0, 0.05], "euler_zyz_deg": [20, 0, 0]}}]},
+           "camera": {"width": 640, "height": 480, "fov_deg": 60},
+           "views": [{"azimuth_deg": a, "elevation_deg": 35.26, "distance": 0.9, "focus": [0.15, 0, 0.05]}
+                     for a in (10, 130, 250)],
+           "render": {"style": "plain", "background": [0, 0, 0], "seed": 0}}
+    cap = tmp_path_factory.mktemp("two") / "cap"
+    simulate_capture(scene_from_dict(doc), cap)
+    return cap
+
+
+@pytest.mark.parametrize("rule, x_near, named", [("largest", -0.25, "--object largest"),
+                                                 ("nearest", 0.25, "--object nearest"),
+                                                 ("0.2,0.1,0", 0.25, "--object 0.2,0.1,0")])
+def test_several_objects_in_view_are_said_and_the_rule_picks_one(ball_and_block, tmp_path, rule, x_near, named):
+    out = tmp_path / "out"
+    r = CliRunner().invoke(cli, ["reconstruct", str(ball_and_block), "-o", str(out), "--no-refine", "--object", rule])
+    assert r.exit_code == 0, r.output
+    assert "warning: 2 separate objects are in view; reconstructed the one at" in r.stderr
+    assert named in r.stderr and "choose another with --object largest|nearest|X,Y,Z" in r.stderr
+    doc = json.loads((out / "superquadric.json").read_text())
+    assert doc["params"]["px"] == pytest.approx(x_near, abs=0.01)
+    assert any("2 separate objects" in w for w in doc["fit"]["warnings"])
+
+
+def test_the_object_option_is_shared_and_checked(ball_and_block, tmp_path):
+    r = CliRunner().invoke(cli, ["carve", str(ball_and_block), "-o", str(tmp_path / "c.ply"), "--object", "nearest"])
+    assert r.exit_code == 0 and "2 separate objects are in view" in r.stderr, r.output
+    pts = read_cloud_points(tmp_path / "c.ply")
+    assert np.all(pts[:, 0] > 0.1)  # the ball's alone
+    r = CliRunner().invoke(cli, ["reconstruct", str(ball_and_block), "-o", str(tmp_path / "o"), "--object", "bag"])
+    assert r.exit_code == 2 and "expected largest, nearest or X,Y,Z" in r.output
+    assert "--object" in CliRunner().invoke(cli, ["batch", "--help"]).output
+
+
+def read_cloud_points(path):
+    from stages.formats.fileformats import read_cloud
+
+    return read_cloud(path)[0]
