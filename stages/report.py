@@ -798,6 +798,19 @@ def _confidence_class(c):
     return "good" if c >= 0.8 else ("fair" if c >= 0.5 else "poor")
 
 
+def confidence_inputs(quality):
+    """What the confidence is computed from (stages.confidence: a logistic model of these, times a
+    factor for the position error the cameras leave), as one line for a page."""
+    f = quality.get("features") or {}
+    parts = [("worst view recall", f.get("worst_recall")), ("second-worst view IoU", f.get("second_worst_view_iou")),
+             ("largest camera correction / its prior", f.get("camera_correction_ratio")),
+             ("views", f.get("views")), ("view coverage", f.get("view_coverage")),
+             ("position spread", f.get("position_spread"))]
+    shown = ", ".join(f"{k} {_fmt(v)}" for k, v in parts if v is not None)
+    return ("from a logistic model (fitted on the confidence suite) of " + shown) if shown else \
+        "its inputs are not recorded in this file"
+
+
 def _quality_html(quality, warnings, view_rows):
     """The quality block: confidence with its meaning and parts, per-view IoU and
     the outline's distance to each silhouette, the worst view marked."""
@@ -806,12 +819,11 @@ def _quality_html(quality, warnings, view_rows):
     if quality:
         c = float(quality.get("confidence", 0.0))
         body.append(f'<p><span class="conf {_confidence_class(c)}">confidence {c:.2f}</span> '
-                    f'= agreement {_fmt(quality.get("agreement"))} &times; coverage {_fmt(quality.get("coverage_score"))}'
+                    "= the estimated probability that the volumetric IoU with the true object is 0.9 or more"
                     + ("" if warnings else ' &nbsp; <span class="muted">no warnings</span>') + "</p>")
         body.append(f'<p class="meaning"><b>What it means:</b> {_e(quality.get("meaning") or "")}. '
-                    f'<span class="muted">agreement = clip((worst view IoU &minus; 0.85) / 0.12, 0, 1); coverage = '
-                    f'0.5 + 0.5 clip(view coverage / 0.5, 0, 1), view coverage {_fmt(quality.get("view_coverage"))} '
-                    f'(1: three orthogonal views, 0: two); below 0.5 reconstruct warns.</span></p>')
+                    f'<span class="muted">{_e(confidence_inputs(quality))}; below 0.5 reconstruct '
+                    "warns.</span></p>")
         ious = quality.get("view_iou") or {}
     else:
         body.append('<p class="muted">superquadric.json has no quality block (a fit without --views, or '
@@ -836,12 +848,23 @@ def _quality_html(quality, warnings, view_rows):
     return "\n".join(body)
 
 
+def _corrected_view(view, fit):
+    """``view`` seen from the camera the refinement corrected it to (as the quality block judged it)."""
+    import dataclasses
+
+    corr = (((fit or {}).get("refine") or {}).get("camera_corrections") or {}).get(view.name) or {}
+    T = corr.get("world_from_camera")
+    if T is None:
+        return view
+    return dataclasses.replace(view, world_from_camera=np.asarray(T, float))
+
+
 def _views_html(view_rows):
     out = ['<h2>Views</h2><p class="muted">Close-ups of the object (the inset shows where in the frame); '
            "the silhouette's outline under the superquadric's, colours as each picture's legend says "
            "(green and magenta unless the scene is too much like them).</p><div class=\"views\">"]
     for name, agr, png, _ in view_rows:
-        cap = f"{_e(name)}" + (f": IoU {agr['iou']:.3f}, outline {agr['outline_mean_px']:.2f} px mean"
+        cap = f"{_e(name)}" + (f": IoU {agr['iou']:.4f}, outline {agr['outline_mean_px']:.2f} px mean"
                                if agr.get("iou") is not None and agr.get("outline_mean_px") is not None else "")
         out.append(f'<figure><a href="{_e(png)}"><img src="{_e(png)}" alt="{_e(name)}"></a>'
                    f"<figcaption>{cap}</figcaption></figure>")
@@ -955,15 +978,19 @@ def build_run_report(inputs, out_dir, title=None, resolution=128):
             if sil is None and img is None:
                 inputs.notes.append(f"view {v.name!r} has neither image nor silhouette: left out")
                 continue
+            judged = _corrected_view(v, fit)  # the camera the quality block judged the view from
             try:
-                polys, agr = view_outline(x, v, sil, resolution)
+                polys, agr = view_outline(x, judged, sil, resolution)
+                q_iou = ((doc.get("quality") or {}).get("view_iou") or {}).get(v.name)
+                if q_iou is not None:  # one IoU per view: the number the confidence was computed from
+                    agr = {**agr, "iou": float(q_iou)}
             except ShapesilError as exc:
                 inputs.notes.append(f"view {v.name!r}: {exc}")
                 continue
             drawn.append((v, view_scene(img, sil, polys), agr, (img, sil, polys)))
         colours = outline_colours([scene for _, scene, _, _ in drawn]) if drawn else None
         for v, scene, agr, inputs_of_view in drawn:
-            info = f"IoU {agr['iou']:.3f}" if agr.get("iou") is not None else None
+            info = f"IoU {agr['iou']:.4f}" if agr.get("iou") is not None else None
             pic = draw_view(scene, v.name, info, colours,
                             grasp_drawing.view_overlays(grasps, v.camera, v.world_from_camera))
             name = f"views/{_safe(v.name)}.png"
@@ -1037,9 +1064,9 @@ def batch_index_html(summary, entries, hist_png, title):
     metrics = [m for m in METRIC_COLUMNS if any((e["row"].get("evaluation") or {}).get(m) is not None for e in entries)]
     params = list(sq.PARAM_NAMES)
     head = ["", "dataset", "status", "confidence", "warnings"] + metrics + ["volume"] + params + ["time s", "message"]
-    body.append('<h2>Datasets</h2><p class="muted">Click a header to sort. Failures first. Confidence: 1 when every '
-                "view's silhouette is matched to IoU 0.97 or better by views that span 3D, 0 when some view "
-                "disagrees at 0.85 or worse; hover over a warnings count to read them.</p>")
+    body.append('<h2>Datasets</h2><p class="muted">Click a header to sort. Failures first, their error in the '
+                "status column. Confidence: the estimated probability that the volumetric IoU is 0.9 or more "
+                "(each run's page shows its inputs); hover over a warnings count to read them.</p>")
     body.append('<div class="scroll"><table class="sortable"><thead><tr>'
                 + "".join(f"<th>{_e(h)}</th>" for h in head) + "</tr></thead><tbody>")
     for e in entries:
@@ -1056,7 +1083,9 @@ def batch_index_html(summary, entries, hist_png, title):
             msg = _e(msg)
         total = (r.get("times") or {}).get("total")
         conf, warns = e.get("confidence"), e.get("warnings") or []
-        cells = [f"<td>{thumb}</td>", f'<td class="l">{name}</td>', f'<td class="l">{_e(status)}</td>']
+        # a failure's error goes where the eye lands, beside its name (the table scrolls sideways)
+        state = f'{_e(status)}: <span class="err">{msg}</span>' if status == "failed" and msg else _e(status)
+        cells = [f"<td>{thumb}</td>", f'<td class="l">{name}</td>', f'<td class="l">{state}</td>']
         cells.append(f'<td data-v="{_e("" if conf is None else conf)}">'
                      + (f'<span class="conf {_confidence_class(conf)}">{conf:.2f}</span>' if conf is not None else _fmt(None))
                      + "</td>")

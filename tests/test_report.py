@@ -298,8 +298,15 @@ def test_page_shows_confidence_meaning_per_view_iou_and_warnings(two_view_run, t
     assert f"confidence {quality['confidence']:.2f}" in page
     assert "What it means:" in page and "volumetric IoU with the true object is at least 0.9" in page  # the meaning
     assert f"view coverage {quality['view_coverage']:.6g}" in page
+    # what the confidence is now, and its inputs; not the agreement x coverage formula it no longer uses
+    assert f"confidence {quality['confidence']:.2f}</span> = the estimated probability that the volumetric IoU" in page
+    assert "agreement" not in page.split("<h2>Quality</h2>")[1].split("</p>")[0]
+    f = quality["features"]
+    assert f"worst view recall {f['worst_recall']:.6g}" in page and f"views {f['views']}" in page
+    assert f"second-worst view IoU {f['second_worst_view_iou']:.6g}" in page
     for name, iou in quality["view_iou"].items():                         # per-view IoU, the worst marked
         assert re.search(rf"<td class=\"l\">{name}( <span class=\"muted\">\(worst\)</span>)?</td><td>{iou:.4g}</td>", page), name
+        assert f"{name}: IoU {iou:.4f}, outline" in page                   # one number per view: the caption too
     assert f"{quality['worst_view']} <span class=\"muted\">(worst)</span>" in page
     assert f"Warnings ({len(warnings)})" in page
     for w in warnings:
