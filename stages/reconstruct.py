@@ -92,14 +92,16 @@ def _masks_for(viewset, options, progress=None):
     if not all(s or i for s, i in zip(have_sil, have_img)):
         missing = [v.name for v, s, i in zip(viewset.views, have_sil, have_img) if not (s or i)]
         raise ShapesilError(f"{viewset.path}: view(s) {', '.join(missing)} have neither a silhouette nor an image")
-    from stages.segment import cameras_of, check_silhouettes, load_backgrounds, segment_images
+    from stages.segment import cameras_of, check_silhouettes, load_backgrounds, log_segment, segment_images
 
     names = [v.name for v in viewset.views]
     seg = options.segment
     backgrounds = load_backgrounds(seg.background, viewset.views)
+    t0 = time.perf_counter()
     masks, notes = segment_images([v.load_image() for v in viewset.views], seg.method, seg.method_options(),
                                   backgrounds, names, progress=StepProgress(progress, "segment"),
                                   cameras=cameras_of(viewset))
+    log_segment(seg.method, names, masks, notes, time.perf_counter() - t0)
     return masks, True, list(notes) + [str(w) for w in check_silhouettes(masks, names)]
 
 

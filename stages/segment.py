@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -865,6 +866,16 @@ def segment_images(images, method="auto", options=None, backgrounds=None, names=
 
 # --- files -----------------------------------------------------------------------------------
 
+def log_segment(method, names, masks, notes, seconds):
+    """-v: what the segmentation decided and how long it took; -vv: each view's silhouette."""
+    log.info("segment: %d silhouette(s) by %s, %d remark(s)%s, %.0f ms", len(masks), method, len(notes),
+             "" if not notes else f" ({notes[0]}{' ...' if len(notes) > 1 else ''})", 1000 * seconds)
+    for name, m in zip(names, masks):
+        ys, xs = np.nonzero(m)
+        box = f"x {xs.min()}-{xs.max()}, y {ys.min()}-{ys.max()}" if len(xs) else "empty"
+        log.debug("segment: view %r: %d px (%.1f%% of the frame), %s", name, len(xs), 100 * len(xs) / m.size, box)
+
+
 def mask_filenames(names):
     """One distinct, filesystem-safe PNG name per view."""
     return safe_file_names(names, ".png")
@@ -924,7 +935,9 @@ def run_segment(views_path, out_dir, options=None, overwrite=False, progress=Non
         raise ShapesilError("--background is only used by the auto method")
     names = [v.name for v in viewset.views]
     log.info("segmenting %d view(s) of %s with method %s", len(images), viewset.path, method)
+    t0 = time.perf_counter()
     masks, notes = segment_images(images, method, opts, backgrounds, names, progress, cameras_of(viewset))
+    log_segment(method, names, masks, notes, time.perf_counter() - t0)
     warnings = check_silhouettes(masks, names)
     files = mask_filenames(names)
     with atomic_dir(out_dir, overwrite, command="segment") as tmp:

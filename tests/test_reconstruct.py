@@ -310,3 +310,24 @@ def read_cloud_points(path):
     from stages.formats.fileformats import read_cloud
 
     return read_cloud(path)[0]
+
+
+def test_each_stage_says_what_it_decided_and_how_long_at_v_and_more_at_vv(tmp_path):
+    from stages.sim.simulate import scene_from_dict, simulate_capture
+
+    cap = tmp_path / "cap"
+    simulate_capture(scene_from_dict(thesis_table1("cube", camera={"width": 320, "height": 240, "fov_deg": 50})), cap)
+    doc = json.loads((cap / "views.json").read_text())
+    for v in doc["views"]:
+        del v["silhouette"]  # images only: reconstruct segments them
+    (cap / "views.json").write_text(json.dumps(doc))
+    stages = ("segment", "carve", "fit", "refine", "quality")
+    v1 = CliRunner().invoke(cli, ["-v", "reconstruct", str(cap), "-o", str(tmp_path / "a")])
+    assert v1.exit_code == 0, v1.output
+    for stage in stages:
+        line = next((x for x in v1.stderr.splitlines() if x.startswith(f"INFO: {stage}:")), None)
+        assert line is not None and " ms" in line, (stage, v1.stderr)
+    v2 = CliRunner().invoke(cli, ["-vv", "reconstruct", str(cap), "-o", str(tmp_path / "b")])
+    assert v2.exit_code == 0, v2.output
+    for stage in ("segment", "carve", "fit", "refine"):
+        assert any(x.startswith(f"DEBUG: {stage}:") for x in v2.stderr.splitlines()), (stage, v2.stderr)

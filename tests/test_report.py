@@ -565,3 +565,17 @@ def test_batch_pages_in_chromium(segmented_batch, tmp_path):
     scroll_width, shot = browse(root / "report" / "datasets" / "cyl" / "index.html", screenshot=tmp_path / "cyl.png")
     assert scroll_width <= 1280 and np.all(shot[:, -16:] == 255)
     assert colour_pixels(shot, rp.SQ_COLOR) > 500 and colour_pixels(shot, rp.SIL_COLOR) > 500
+
+
+def test_a_failed_datasets_error_is_shown_beside_its_name():
+    """The error sits in the status column, where the eye lands, not only in the last (off-screen) column."""
+    entries = [{"row": {"name": "bad", "status": "failed", "error": "views.json: unknown key 'silhoutte'"},
+                "page": None, "thumb": None, "confidence": None, "warnings": []},
+               {"row": {"name": "good", "status": "ok", "params": {}}, "page": None, "thumb": None,
+                "confidence": 0.9, "warnings": []}]
+    page = rp.batch_index_html({"counts": {"failed": 1, "ok": 1}}, entries, None, "batch")
+    row = page.split('<tr class="failed">')[1].split("</tr>")[0]
+    cells = row.split("</td>")
+    assert "failed: <span class=\"err\">views.json: unknown key &#x27;silhoutte&#x27;</span>" in cells[2]
+    assert "estimated probability that the volumetric IoU is 0.9 or more" in page
+    assert "0.85 or worse" not in page
