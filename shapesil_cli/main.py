@@ -73,5 +73,24 @@ def cli(verbose, quiet):
     """
 
 
-if __name__ == "__main__":
+def main():
+    """The ``shapesil`` program (the console script): the group, stopped cleanly by SIGTERM."""
+    _terminate_cleanly()
     cli()
+
+
+def _terminate_cleanly():
+    """SIGTERM (a kill, a CI timeout, a scheduler) unwinds like Ctrl-C: the atomic writes remove their
+    temporaries, so a run stopped before its outputs were complete leaves nothing behind."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        def stop(signum, frame):
+            raise SystemExit(128 + signum)
+
+        signal.signal(signal.SIGTERM, stop)
+
+
+if __name__ == "__main__":
+    main()

@@ -277,3 +277,63 @@ def test_batch_output_inside_its_input_is_refused(cap, tmp_path):
     failed(run("batch", caps, "-o", caps / "results"), "lies inside the input folder")
     failed(run("batch", caps, "-o", caps), "is the folder this batch reads (ROOT)")
     assert not (caps / "results").exists()
+
+
+# --- killed runs ----------------------------------------------------------------------------------
+
+def _start(args, tmp_path):
+    import subprocess
+    import sys
+
+    with open(tmp_path / "stderr.txt", "w") as log:  # the child has its own copy of the descriptor
+        proc = subprocess.Popen([sys.executable, "-m", "shapesil_cli.main", *map(str, args)],
+                                stdout=subprocess.DEVNULL, stderr=log, cwd=tmp_path)
+    return proc, tmp_path / "stderr.txt"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("how", ["SIGTERM", "SIGKILL"])
+def test_a_run_killed_before_it_wrote_its_outputs_leaves_nothing(cap, tmp_path, how):
+    import signal
+
+    from polling import wait_until
+
+    out = tmp_path / "out"
+    before = sorted(p.name for p in tmp_path.iterdir())
+    proc, err = _start(["reconstruct", cap, "-o", out, "--points", "3000000"], tmp_path)
+    try:  # a carve of three million points reports its progress: it is busy, nothing written yet
+        wait_until(lambda: "carve" in err.read_text() or proc.poll() is not None, timeout_s=120,
+                   what="the carve under way")
+        assert proc.poll() is None, err.read_text()
+        proc.send_signal(getattr(signal, how))
+        proc.wait(timeout=60)
+    finally:
+        proc.kill()
+    assert not out.exists()
+    left = sorted(p.name for p in tmp_path.iterdir() if p.name != "stderr.txt")
+    assert left == before, left  # no output, and no temporary either
+    assert "Traceback" not in err.read_text()
+
+
+@pytest.mark.slow
+def test_a_run_killed_after_it_wrote_its_outputs_is_fine(cap, tmp_path):
+    import signal
+
+    from polling import wait_until
+
+    out = tmp_path / "out"
+    # the grasp planning after reconstruct stands for "work after the outputs": kill reconstruct as soon as
+    # its outputs are there; they are complete (renamed into place whole) and every reader takes them
+    proc, err = _start(["reconstruct", cap, "-o", out, "--no-refine"], tmp_path)
+    try:
+        wait_until(lambda: (out / "superquadric.json").exists() or proc.poll() is not None, timeout_s=120,
+                   what="the outputs")
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=60)
+    finally:
+        proc.kill()
+    assert read_manifest(out)["reconstruct"] == sorted(["cloud.ply", "superquadric.json"])
+    read_json(out / "superquadric.json", "superquadric")
+    r = run("evaluate", out / "superquadric.json")
+    assert r.exit_code == 0, r.output
+    assert run("fit", out / "cloud.ply", "-o", tmp_path / "again.json", "-q").exit_code == 0
