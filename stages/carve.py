@@ -634,6 +634,24 @@ def find_objects(masks, views, min_fraction=0.05):
     return list(found.values())
 
 
+def _views_disagree(masks, views):
+    """A warning when each view shows one object but the views' centroid rays miss each other by more
+    than half the object's size: each view may have picked a different one of several objects."""
+    if len(masks) < 2 or not all(np.any(m) for m in masks):
+        return None
+    rays = [_ray(v, np.asarray(m, bool)) for v, m in zip(views, masks)]
+    x, rms = _meet(rays)
+    sizes = [math.sqrt(float(np.count_nonzero(m))) * float(np.linalg.norm(x - v.world_from_camera[:3, 3]))
+             / float(v.camera.focal) for v, m in zip(views, masks)]
+    size = float(np.median(sizes))
+    if not rms > 0.5 * size:
+        return None
+    return (f"the views' silhouettes may not show the same object: the rays through their centres miss each other "
+            f"by {rms:.3g} (RMS) where the object is about {size:.3g} across; several objects may be in view, each "
+            "view showing another. Give silhouettes that show every object (or --segment-method nonblack or color, "
+            "which keep every part) and choose with --object largest|nearest|X,Y,Z")
+
+
 def choose_object(masks, views, rule="largest", min_fraction=0.05):
     """Keep one object when the silhouettes show several: (masks, warning or None).
 
@@ -642,7 +660,7 @@ def choose_object(masks, views, rule="largest", min_fraction=0.05):
     how = object_rule(rule)
     objects = find_objects(masks, views, min_fraction)
     if len(objects) < 2:
-        return masks, None
+        return masks, _views_disagree(masks, views)
     if isinstance(how, str) and how == "largest":
         pick = max(objects, key=lambda o: o["size"])
         why = "--object largest: the most volume as the views see it"

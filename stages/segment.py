@@ -735,9 +735,12 @@ def agree_across_views(images, masks, cameras, holes="fill", notes=None, names=N
             break
         h, score, regions, masks = best
         if notes is not None:
-            notes.append(f"view {(names or list(range(n)))[h]!r}: its silhouette disagreed with the other views' "
-                         "cameras and was searched for "
-                         f"again inside their visual hull (every view now agrees to {min(score):.2f})")
+            notes.append(f"view {(names or list(range(n)))[h]!r}: its silhouette lay outside the other views' "
+                         "visual hull (a distractor, or another object: several may be in view) and was searched "
+                         f"for again inside it, so the object the other views agree on was taken (every view now "
+                         f"agrees to {min(score):.2f}); to choose among several objects, give their silhouettes "
+                         "(or use --segment-method nonblack or color, which keep every part) and --object "
+                         "largest|nearest|X,Y,Z")
     # what is left sticking out of the others' hull (a blob merged with the object) is cut off, at half
     # the margin: the others' hull only ever over-estimates where the object is
     for i in range(n):

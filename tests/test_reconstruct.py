@@ -331,3 +331,25 @@ def test_each_stage_says_what_it_decided_and_how_long_at_v_and_more_at_vv(tmp_pa
     assert v2.exit_code == 0, v2.output
     for stage in ("segment", "carve", "fit", "refine"):
         assert any(x.startswith(f"DEBUG: {stage}:") for x in v2.stderr.splitlines()), (stage, v2.stderr)
+
+
+def test_views_that_each_show_another_object_are_told(tmp_path):
+    """view_00 sees only the ball, the other two only the block (as when each view's segmentation picked
+    another of two objects): the carve says the views may not show the same object."""
+    import shutil
+
+    from stages.sim.simulate import scene_from_dict, simulate_capture
+
+    parts = {"ball": {"type": "sphere", "radius": 0.04, "pose": {"position": [0.25, 0.0, 0.04]}},
+             "block": {"type": "box", "size": [0.08, 0.06, 0.1], "pose": {"position": [-0.25, 0.0, 0.05]}}}
+    for name, obj in parts.items():
+        simulate_capture(scene_from_dict({
+            "format": "shapesil.scene/1", "units": "m", "object": obj,
+            "camera": {"width": 640, "height": 480, "fov_deg": 60},
+            "views": [{"azimuth_deg": a, "elevation_deg": 35.26, "distance": 0.9, "focus": [0.15, 0, 0.05]}
+                      for a in (10, 130, 250)]}), tmp_path / name)
+    shutil.copy(tmp_path / "ball" / "silhouettes" / "view_00.png", tmp_path / "block" / "silhouettes" / "view_00.png")
+    r = CliRunner().invoke(cli, ["carve", str(tmp_path / "block"), "-o", str(tmp_path / "c.ply")])
+    assert "the views' silhouettes may not show the same object" in r.stderr, r.output
+    r = CliRunner().invoke(cli, ["carve", str(tmp_path / "ball"), "-o", str(tmp_path / "d.ply")])
+    assert r.exit_code == 0 and "may not show the same object" not in r.stderr
