@@ -241,7 +241,7 @@ def _non_default_value(p):
 
 
 # options whose values have a form of their own
-EXAMPLES = {"--board": "7x5", "--square": "20mm", "--marker": "15mm", "--tcp": "0,0,0.1"}
+EXAMPLES = {"--board": "7x5", "--square": "20mm", "--marker": "15mm", "--tcp": "0,0,0.1", "--object": "nearest"}
 
 
 def _declared_of(p):
