@@ -447,7 +447,7 @@ def test_cli_background_images(capture, tmp_path):
     small = tmp_path / "small.png"
     write_image(small, np.zeros((10, 10, 3), np.uint8))
     r = invoke(views, "-o", tmp_path / "x", "--background", small)
-    assert r.exit_code == 1 and "background is 10x10 but view 'view_00'" in r.output
+    assert r.exit_code == 1 and "background is 10x10 but the camera of view 'view_00' is 320x240" in r.output
     folder = tmp_path / "empty"
     folder.mkdir()
     r = invoke(views, "-o", tmp_path / "x", "--background", folder)
@@ -535,7 +535,7 @@ def test_a_distractor_taken_for_the_object_is_found_again_inside_the_others_hull
     got = agree_across_views(images, masks, cams, notes=notes, names=["a", "b", "c"])
     assert iou(got[0], exact[0]) > 0.94   # measured 0.947 (GrabCut inside the others' hull, realistic render)
     assert iou(got[1], exact[1]) > 0.99 and iou(got[2], exact[2]) > 0.99
-    assert any("view 'a': its silhouette disagreed" in n for n in notes)
+    assert any("view 'a': its silhouette lay outside the other views' visual hull" in n for n in notes)
 
 
 def test_a_blob_merged_with_the_object_is_cut_off(three_views):
