@@ -46,11 +46,21 @@ def test_one_superquadric_objects_score_high(results):
 
 def test_objects_no_superquadric_describes_score_clearly_lower_and_warn(results):
     box = results["box"].quality["confidence"]
-    for name in ("L", "two parts"):
+    for name in ("L",):
         r = results[name]
         print(f"\n{name}: confidence {r.quality['confidence']:.2f}, worst view IoU {r.quality['worst_view_iou']:.3f} (box {box:.2f})")
         assert r.quality["confidence"] < 0.5 <= box - 0.4
         assert any("low confidence" in w and "not be a single superquadric" in w for w in r.warnings)
+
+
+def test_two_parts_apart_in_every_view_are_two_objects_one_taken_and_said(results):
+    """A sphere and a box 4.5 cm apart never touch in any view: from the silhouettes they are two
+    objects (issue 20: say so, take one by --object's rule). Before, both were fitted as one superquadric
+    (confidence under 0.5, "may not be a single superquadric"); measured now: the box alone, confidence 0.93."""
+    r = results["two parts"]
+    assert any("2 separate objects are in view" in w and "--object largest" in w for w in r.warnings), r.warnings
+    assert r.params[8] == pytest.approx(0.66, abs=0.005)   # the box (the larger), centre x 0.66
+    assert r.quality["confidence"] >= 0.9
 
 
 def recipe_silhouette(img):
