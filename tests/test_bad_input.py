@@ -165,9 +165,15 @@ def test_outputs_are_not_overwritten_and_inputs_not_modified(work):
     out = work.parent / "cloud.ply"
     out.write_text("precious")
     r = run(["carve", work, "-o", out])
-    assert r.exit_code == 1 and "already exists (use --overwrite" in r.output
-    assert out.read_text() == "precious"
+    assert r.exit_code == 1 and "already exists and shapesil did not write it" in r.output
+    assert "use --overwrite" not in r.output  # --overwrite would not replace it either: no dead-end hint
     r = run(["carve", work, "-o", out, "--overwrite"])
+    assert r.exit_code == 1 and out.read_text() == "precious"
+    out.unlink()
+    assert run(["carve", work, "-o", out]).exit_code == 0
+    r = run(["carve", work, "-o", out])
+    assert r.exit_code == 1 and "already exists (use --overwrite" in r.output
+    r = run(["carve", work, "-o", out, "--overwrite"])  # its own cloud: replaced
     assert r.exit_code == 0
     assert out.read_bytes().startswith(b"ply")
     assert {p: p.read_bytes() for p in work.rglob("*") if p.is_file()} == before
