@@ -514,10 +514,10 @@ def test_intrinsics_data_errors_name_the_file(few_images, tmp_path, case, messag
 
 def test_intrinsics_refuses_to_overwrite(few_images, tmp_path):
     out = tmp_path / "camera.json"
-    out.write_text("keep me")
+    out.write_text('{"format": "shapesil.camera/1", "note": "keep me"}')  # a camera file shapesil wrote
     err = fail(["calibrate", "intrinsics", *few_images["boards"], *BOARD, "--min-images", "3", "-o", out])
     assert "camera.json: already exists (use --overwrite to replace it)" in err
-    assert out.read_text() == "keep me"
+    assert "keep me" in out.read_text()
     r = run(["calibrate", "intrinsics", *few_images["boards"], *BOARD, "--min-images", "3", "-o", out, "--overwrite"])
     assert r.exit_code == 0, r.output
     assert read_camera(out)[1]["images_used"] == 4
@@ -646,9 +646,9 @@ def test_handeye_small_set_and_overwrite(small, tmp_path):
     poses = tmp_path / "poses.txt"
     write_matrix_poses(poses, small["B"])
     out = tmp_path / "he.json"
-    out.write_text("keep")
+    out.write_text('{"format": "shapesil.handeye/1", "note": "keep"}')  # a hand-eye file shapesil wrote
     err = fail(handeye_args(small["camera"], poses, small["paths"], out))
-    assert "he.json: already exists (use --overwrite to replace it)" in err and out.read_text() == "keep"
+    assert "he.json: already exists (use --overwrite to replace it)" in err and "keep" in out.read_text()
     r = run(handeye_args(small["camera"], poses, small["paths"], out) + ["--overwrite", "-q"])
     assert r.exit_code == 0 and r.stderr == "" and r.stdout.strip() == str(out)
     X, doc = read_handeye(out)

@@ -345,7 +345,7 @@ def test_sim_hardware_command_refuses_to_overwrite_calibration(tmp_path):
     res = CliRunner().invoke(cli, ["sim-hardware", str(scene), "-o", str(tmp_path / "cal"), "--robot-port", "0",
                                    "--camera-port", "0"])
     assert res.exit_code == 1
-    assert "camera.json: already exists (use --overwrite" in res.output
+    assert "camera.json: already exists and shapesil did not write it" in res.output
     assert "Traceback" not in res.output
 
 
