@@ -49,6 +49,7 @@ from stages.errors import ShapesilError
 from stages.formats.fileformats import (
     atomic_dir,
     atomic_path,
+    check_not_input,
     check_output,
     clean_stale_temporaries,
     dumps,
@@ -232,7 +233,8 @@ def process_dataset(task):
         from stages.reconstruct import run_reconstruct
 
         opts = options.resolved()
-        doc = run_reconstruct(views, out_dir, opts.reconstruct, overwrite=True)
+        # a dataset's folder is the batch's: its reconstruct may replace what the batch wrote there
+        doc = run_reconstruct(views, out_dir, opts.reconstruct, overwrite=True, replaces=("batch",))
         times = {k: float(v) for k, v in ((doc.get("fit") or {}).get("time_s") or {}).items() if isinstance(v, (int, float))}
         evaluation = None
         if truth is not None and opts.evaluate:
@@ -245,7 +247,7 @@ def process_dataset(task):
             times["evaluate"] = time.perf_counter() - t0
         times["total"] = time.perf_counter() - t_start
         row = _rowify(name, "ok", out_rel, views_rel, truth_rel, doc, evaluation, times)
-        with atomic_dir(out_dir, overwrite=True, command="batch") as tmp:  # also drops an old error.log
+        with atomic_dir(out_dir, overwrite=True, command="batch", replaces=("reconstruct",)) as tmp:  # also drops an old error.log
             if evaluation is not None:
                 write_json(tmp / "evaluation.json", evaluation)
             write_json(tmp / "run.json", {"format": RUN_FORMAT, "status": "ok", "inputs_sha256": in_hash,
@@ -262,7 +264,7 @@ def process_dataset(task):
         row = _rowify(name, "failed", out_rel, views_rel, truth_rel, times=times, error=message,
                       log_rel=rel(out_dir / "error.log", results))
         try:  # the dataset's folder then holds only the error: no stale results beside it
-            with atomic_dir(out_dir, overwrite=True, command="batch", prune="shapesil") as tmp:
+            with atomic_dir(out_dir, overwrite=True, command="batch", prune="shapesil", replaces=("reconstruct",)) as tmp:
                 (tmp / "error.log").write_text(
                     f"dataset: {name}\nviews: {views}\nerror: {message}\n\n" + traceback.format_exc(), encoding="utf-8")
                 write_json(tmp / "run.json", {"format": RUN_FORMAT, "status": "failed", "error": message,
@@ -493,7 +495,7 @@ def aggregate(values):
 
 
 def read_summary(path):
-    """Read and check a summary.json (format and stages/schemas/batch_summary.schema.json)."""
+    """Read and check a summary.json (format and stages/formats/schemas/batch_summary.schema.json)."""
     return read_json(path, "batch_summary")
 
 
@@ -534,13 +536,16 @@ def run_batch(root, results_dir, options=None, jobs=None, scheduler=None, force=
     results_dir = Path(results_dir)
     options = (options or BatchOptions()).resolved()
     jobs = jobs or os.cpu_count() or 1
+    if root.is_dir() and results_dir.resolve() == root.resolve():
+        raise ShapesilError(f"{results_dir}: is the folder this batch reads (ROOT); choose a results folder "
+                            "outside it")
     datasets = discover(root, results_dir)
     if not datasets:
         raise ShapesilError(f"{root}: no captures found (folders with a views.json)")
-    if results_dir.resolve() == root.resolve():
-        raise ShapesilError(f"{results_dir}: the results folder must differ from ROOT")
     if (results_dir / "views.json").is_file() or any(results_dir.resolve() == d.views.parent.resolve() for d in datasets):
         raise ShapesilError(f"{results_dir}: is a capture folder; choose another results folder")
+    # results inside ROOT would be read by the next batch over ROOT (its segmented copies are captures too)
+    check_not_input(results_dir, input_folders=[root], folder=True)
     _check_results_dir(results_dir, overwrite)
     check_output(results_dir, True, folder=True, inputs=[root] + [d.views for d in datasets])
     client = connect_dask(scheduler) if scheduler else None  # unreachable: fail before writing anything

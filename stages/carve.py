@@ -58,19 +58,35 @@ class CarveOptions:
                              min=0, max=20)
     tolerance_px: float | None = option(None, "Carve: a point is cut only when it lies outside a silhouette by more "
                                         "than this many pixels (calibration error) [default: what the capture's "
-                                        "calibration says a pose error moves a silhouette by, else 1].",
+                                        "calibration says a pose error moves a silhouette by, else 1 for segmented "
+                                        "silhouettes and 0 for given ones].",
                                         kind="float", min=0.0, max=1000.0)
     misses: int | None = option(None, "Carve: views that may disagree: a point is cut only when more than this many "
-                                "views put it outside their silhouette [default: one per six views, so 0 for up to "
-                                "five views; a ring of 16 photographs tolerates 2 that lose a shadowed part].",
+                                "views put it outside their silhouette [default: for segmented silhouettes one per "
+                                "six views, so 0 for up to five views and 2 for a ring of 16 photographs that lose a "
+                                "shadowed part; 0 for given ones].",
                                 kind="int", min=0, max=1000)
-    extremes: int = option(3, "Carve: rounds of extra rays around the hull's local extremes, so thin parts' tips "
-                           "are reached (each halves the spacing; 0: off; not needed above 50000 points).",
-                           min=0, max=10)
+    extremes: int | None = option(None, "Carve: rounds of extra rays around the hull's local extremes, so thin parts' "
+                                  "tips are reached (each halves the spacing; 0: off; not needed above 50000 points) "
+                                  "[default: 3 for segmented silhouettes, 0 for given ones].",
+                                  kind="int", min=0, max=10)
+    object: str = option("largest", "Several objects in view: which one to reconstruct: largest (the most "
+                         "volume as the views see it), nearest (to the cameras) or X,Y,Z (the one nearest that "
+                         "point, world frame); a warning says how many were seen and which was taken.",
+                         kind="str", metavar="largest|nearest|X,Y,Z")
     depth_prior: float = option(3.0, "Carve: where the views leave the hull open (two views, or all from nearly one "
                                 "direction), it is closed at this many times the largest silhouette radius from the "
                                 "centre (or before the nearest camera).", min=1.0, max=100.0)
 
+
+
+    def check_given(self, given):
+        """(option, message) for a value the options model cannot check by itself."""
+        try:
+            object_rule(self.object)
+        except ShapesilError as exc:
+            return [("object", str(exc))]
+        return []
 
 @dataclass
 class Outline:
@@ -350,20 +366,27 @@ def _extreme_rays(dirs, ext, count, spacing):
     return new / np.linalg.norm(new, axis=1, keepdims=True)
 
 
-def carve_outlines(outlines, poses, options=None, plane=None, tolerance_px=None, progress=None):
+def carve_outlines(outlines, poses, options=None, plane=None, tolerance_px=None, progress=None, exact=False):
     """The carve itself, on prepared outlines: returns (points (N, 3), info dict).
 
     ``plane`` ((4,) [nx, ny, nz, d], the object on the +n side) cuts every ray
-    at the plane; ``tolerance_px`` (default: ``options.tolerance_px``, else 1)
-    grows every silhouette by that many pixels before carving (calibration
-    error); ``options.misses`` views may disagree with a point before it is cut.
+    at the plane; ``tolerance_px`` (default: ``options.tolerance_px``, else what
+    the caller knows of the calibration, else 1) grows every silhouette by that
+    many pixels before carving (calibration error); ``options.misses`` views may
+    disagree with a point before it is cut. ``exact``: the silhouettes were given,
+    not segmented; unless the options or the calibration say otherwise they are
+    carved tight, as the thesis does (no tolerance, no misses, no extra rays: the
+    tolerance costs a thesis fit on exact silhouettes about 0.03 of IoU, see
+    docs/carve.md).
     """
     opt = options or CarveOptions()
     if len(outlines) < 2:
         raise ShapesilError(f"carving needs at least two views with silhouettes, got {len(outlines)}")
-    tol = opt.tolerance_px if opt.tolerance_px is not None else (tolerance_px if tolerance_px is not None else 1.0)
-    misses = opt.misses if opt.misses is not None else default_misses(len(outlines))
+    tol = opt.tolerance_px if opt.tolerance_px is not None else (
+        tolerance_px if tolerance_px is not None else (0.0 if exact else 1.0))
+    misses = opt.misses if opt.misses is not None else (0 if exact else default_misses(len(outlines)))
     misses = min(misses, len(outlines) - 2)  # two views always have to agree
+    extremes = opt.extremes if opt.extremes is not None else (0 if exact else 3)
     centre, radius, radii = bounding_sphere(outlines, poses, opt.radius_factor)
     warnings = []
     if plane is not None:
@@ -382,7 +405,7 @@ def carve_outlines(outlines, poses, options=None, plane=None, tolerance_px=None,
         radius = cap
     cams = [invert(T) for T in poses]
     tables = view_tables(outlines, cams, centre, opt.polar_bins, tol)
-    n_main, per_round = extreme_budget(opt.points, opt.extremes)
+    n_main, per_round = extreme_budget(opt.points, extremes)
     dirs = fibonacci_sphere(n_main)
     limit = plane_limit(centre, dirs, plane) if plane is not None else None
     growth = 0
@@ -403,7 +426,7 @@ def carve_outlines(outlines, poses, options=None, plane=None, tolerance_px=None,
     added = 0
     if per_round:
         spacing = math.sqrt(4 * math.pi / len(dirs))
-        for _ in range(opt.extremes):
+        for _ in range(extremes):
             new = _extreme_rays(dirs, np.where(open_, -np.inf, ext), per_round, spacing)
             if len(new) == 0:
                 break
@@ -436,6 +459,8 @@ def carve_outlines(outlines, poses, options=None, plane=None, tolerance_px=None,
         "extreme_rays": int(added),
         "tolerance_px": float(tol),
         "misses": int(misses),
+        "extremes": int(extremes),
+        "silhouettes": "given: carved tight" if exact else "segmented: carved with tolerance",
         "support_plane": None if plane is None else [float(v) for v in plane],
         "views": [o.name for o in outlines],
         "border_views": [o.name for o in outlines if o.touches_border],
@@ -465,14 +490,29 @@ def prepare_outlines(viewset, options=None, masks=None):
     return outlines, poses, warnings
 
 
-def carve_viewset(viewset, options=None, masks=None, support_plane=None, progress=None):
+def silhouettes_given(viewset, masks=None):
+    """Were the silhouettes given (exact, e.g. rendered) rather than segmented? True when they are read
+    from a views.json that no segmentation wrote (no ``segment`` record); masks handed over in memory
+    are of unknown origin, so not."""
+    return masks is None and "segment" not in viewset.extra and all(v.silhouette is not None for v in viewset.views)
+
+
+def carve_viewset(viewset, options=None, masks=None, support_plane=None, progress=None, exact=None):
     """Carve from a ViewSet (silhouettes loaded from disk unless ``masks`` given); the
-    support plane is ``support_plane`` or else the view set's own."""
+    support plane is ``support_plane`` or else the view set's own. ``exact`` (default:
+    ``silhouettes_given``): carve tight (see ``carve_outlines``)."""
     t0 = time.perf_counter()
+    exact = silhouettes_given(viewset, masks) if exact is None else exact
+    opt = options or CarveOptions()
+    if masks is None:
+        masks = [v.load_silhouette() for v in viewset.views]
+    masks, several = choose_object(masks, viewset.views, opt.object, opt.min_blob)
     outlines, poses, warnings = prepare_outlines(viewset, options, masks)
+    if several:
+        warnings.insert(0, several)
     t1 = time.perf_counter()
     plane = support_plane if support_plane is not None else viewset.support_plane
-    points, info = carve_outlines(outlines, poses, options, plane=plane, progress=progress)
+    points, info = carve_outlines(outlines, poses, options, plane=plane, progress=progress, exact=exact)
     info["warnings"] = warnings + info["warnings"]
     info["units"] = viewset.units
     info["time_s"] = {"outlines": t1 - t0, "carve": time.perf_counter() - t1}
@@ -489,7 +529,7 @@ def run_carve(views_path, output, options=None, overwrite=False, support_plane=N
     """File-level entry: views.json -> cloud.ply. Returns the carve info. ``support_plane``
     ((4,), world frame) overrides views.json's; ``progress(i, n, label)`` is told per step."""
     viewset = read_views(views_path)
-    check_output(output, overwrite, inputs=viewset.files())
+    check_output(output, overwrite, inputs=viewset.files(), command="carve", writes=("cloud", (".ply",)))
     if len(viewset) < 2:
         raise ShapesilError(f"{viewset.path}: carving needs at least two views, the file has {len(viewset)}")
     t0 = time.perf_counter()
@@ -500,10 +540,141 @@ def run_carve(views_path, output, options=None, overwrite=False, support_plane=N
 
 
 def log_carve(info, n, seconds):
-    log.info("carve: %d points from %d views (%s), bounding sphere radius %.4g%s, silhouettes grown by %.3g px, "
+    log.info("carve: %d points from %d views (%s), bounding sphere radius %.4g%s, %s: silhouettes grown by %.3g px, "
              "%d view(s) may disagree%s, %.1f ms", n, len(info["views"]), ", ".join(info["views"]), info["sphere_radius"],
              f" after {info['sphere_growths']} growth(s)" if info.get("sphere_growths") else "",
-             info.get("tolerance_px", 0.0), info.get("misses", 0),
+             info.get("silhouettes", "silhouettes"), info.get("tolerance_px", 0.0), info.get("misses", 0),
              ", cut at the support plane" if info.get("support_plane") else "", 1000 * seconds)
     log.debug("carve: sphere centre %s, view radii %s, %d points never shrunk", info["sphere_centre"],
               info.get("view_radii"), info.get("unshrunk_points", 0))
+
+
+# --- several objects in view ----------------------------------------------------------------
+
+def object_rule(value):
+    """``"largest"``, ``"nearest"`` or a (3,) point from ``"X,Y,Z"``; ShapesilError otherwise."""
+    if value in ("largest", "nearest"):
+        return value
+    try:
+        xyz = np.array([float(v) for v in str(value).split(",")])
+    except ValueError:
+        xyz = np.zeros(0)
+    if xyz.shape != (3,) or not np.all(np.isfinite(xyz)):
+        raise ShapesilError(f"expected largest, nearest or X,Y,Z (three numbers, world frame), got {value!r}")
+    return xyz
+
+
+def _blobs(mask, min_fraction):
+    """[(M,) bool mask per connected part at least ``min_fraction`` of the largest], largest first."""
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if n <= 2:
+        return [mask]
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    order = np.argsort(-areas)
+    return [labels == (k + 1) for k in order if areas[k] >= min_fraction * areas[order[0]]]
+
+
+def _ray(view, blob):
+    """(origin, unit direction) of the ray through a blob's centroid, world frame."""
+    ys, xs = np.nonzero(blob)
+    xy = view.camera.pixels_to_normalized(np.array([[xs.mean(), ys.mean()]], float))
+    d = np.append(np.asarray(xy, float).reshape(-1)[:2], 1.0)
+    T = view.world_from_camera
+    w = T[:3, :3] @ d
+    return T[:3, 3].copy(), w / np.linalg.norm(w)
+
+
+def _meet(rays):
+    """The least-squares meeting point of rays and its RMS distance from them."""
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    for o, d in rays:
+        P = np.eye(3) - np.outer(d, d)
+        A += P
+        b += P @ o
+    x = np.linalg.lstsq(A, b, rcond=None)[0]
+    dist = [np.linalg.norm((np.eye(3) - np.outer(d, d)) @ (x - o)) for o, d in rays]
+    return x, float(np.sqrt(np.mean(np.square(dist))))
+
+
+def find_objects(masks, views, min_fraction=0.05):
+    """The separate objects the silhouettes show: [{"centre": (3,), "blobs": [blob mask per view],
+    "size": volume-like size, "distance": mean distance from the cameras}], one entry per object whose
+    parts in every view meet in 3D (each view's part whose centroid ray passes nearest)."""
+    parts = [_blobs(np.asarray(m, bool), min_fraction) for m in masks]
+    if max(len(p) for p in parts) < 2 or len(masks) < 2:
+        return []
+    rays = [[_ray(v, b) for b in p] for v, p in zip(views, parts)]
+    ref = max(range(len(parts)), key=lambda i: len(parts[i]))
+    found = {}
+    for c in range(len(parts[ref])):
+        chosen = {ref: c}
+        x = None
+        for _ in range(2):  # pick per view the part whose ray passes nearest the current meeting point
+            for j in range(len(parts)):
+                if j == ref:
+                    continue
+                if x is None:  # the first guess: the pairing with the ref ray that meets it best
+                    best = min(range(len(parts[j])), key=lambda d: _meet([rays[ref][c], rays[j][d]])[1])
+                else:
+                    best = min(range(len(parts[j])),
+                               key=lambda d: np.linalg.norm((np.eye(3) - np.outer(rays[j][d][1], rays[j][d][1]))
+                                                            @ (x - rays[j][d][0])))
+                chosen[j] = best
+                x, _ = _meet([rays[i][chosen[i]] for i in sorted(chosen)])
+        key = tuple(chosen[i] for i in range(len(parts)))
+        if key in found:
+            continue
+        x, rms = _meet([rays[i][k] for i, k in enumerate(key)])
+        dists = [float(np.linalg.norm(x - v.world_from_camera[:3, 3])) for v in views]
+        # the part's area in the image at its distance: a length^2 per view; their mean^1.5 ~ a volume
+        areas = [float(parts[i][k].sum()) * (dists[i] / float(views[i].camera.focal)) ** 2 for i, k in enumerate(key)]
+        found[key] = {"centre": x, "blobs": [parts[i][k] for i, k in enumerate(key)], "rms": rms,
+                      "size": float(np.mean(areas)) ** 1.5, "distance": float(np.mean(dists))}
+    return list(found.values())
+
+
+def _views_disagree(masks, views):
+    """A warning when each view shows one object but the views' centroid rays miss each other by more
+    than half the object's size: each view may have picked a different one of several objects."""
+    if len(masks) < 2 or not all(np.any(m) for m in masks):
+        return None
+    rays = [_ray(v, np.asarray(m, bool)) for v, m in zip(views, masks)]
+    x, rms = _meet(rays)
+    sizes = [math.sqrt(float(np.count_nonzero(m))) * float(np.linalg.norm(x - v.world_from_camera[:3, 3]))
+             / float(v.camera.focal) for v, m in zip(views, masks)]
+    size = float(np.median(sizes))
+    if not rms > 0.5 * size:
+        return None
+    return (f"the views' silhouettes may not show the same object: the rays through their centres miss each other "
+            f"by {rms:.3g} (RMS) where the object is about {size:.3g} across; several objects may be in view, each "
+            "view showing another. Give silhouettes that show every object (or --segment-method nonblack or color, "
+            "which keep every part) and choose with --object largest|nearest|X,Y,Z")
+
+
+def choose_object(masks, views, rule="largest", min_fraction=0.05):
+    """Keep one object when the silhouettes show several: (masks, warning or None).
+
+    ``rule``: "largest", "nearest" or "X,Y,Z" (see ``CarveOptions.object``). The warning says how
+    many objects were seen, where, which one was taken and by what rule."""
+    how = object_rule(rule)
+    objects = find_objects(masks, views, min_fraction)
+    if len(objects) < 2:
+        return masks, _views_disagree(masks, views)
+    if isinstance(how, str) and how == "largest":
+        pick = max(objects, key=lambda o: o["size"])
+        why = "--object largest: the most volume as the views see it"
+    elif isinstance(how, str):
+        pick = min(objects, key=lambda o: o["distance"])
+        why = f"--object nearest: {pick['distance']:.3g} from the cameras on average"
+    else:
+        pick = min(objects, key=lambda o: float(np.linalg.norm(o["centre"] - how)))
+        why = f"--object {rule}: the nearest to that point"
+
+    def at(o):
+        return "(" + ", ".join(f"{v:.3g}" for v in o["centre"]) + ")"
+
+    others = ", ".join(at(o) for o in objects if o is not pick)
+    warning = (f"{len(objects)} separate objects are in view; reconstructed the one at {at(pick)} ({why}), "
+               f"not the one(s) at {others}; choose another with --object largest|nearest|X,Y,Z")
+    return [np.asarray(b, bool) for b in pick["blobs"]], warning

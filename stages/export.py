@@ -45,7 +45,7 @@ import numpy as np
 from scipy.special import betaln
 
 from stages.errors import ShapesilError
-from stages.formats.fileformats import atomic_path, check_output
+from stages.formats.fileformats import MESH_MARK, atomic_path, check_output, metres_per, normalise_units
 from stages.formats.superquadric_file import largest_part, read_superquadric_parts
 from stages.geometry import superquadric as sq
 from stages.geometry.poses import make_transform, matrix_to_abc
@@ -57,20 +57,9 @@ MAX_RESOLUTION = 2048  # 2 million vertices: the biggest mesh a planner or viewe
 DEFAULT_DENSITY = 1000.0  # kg/m^3 (water), used for a URDF when neither mass nor density is given
 
 # metres per unit
-UNIT_SCALE = {
-    "m": 1.0, "metre": 1.0, "meter": 1.0, "metres": 1.0, "meters": 1.0,
-    "dm": 0.1, "cm": 0.01, "mm": 0.001, "um": 1e-6, "µm": 1e-6,
-    "in": 0.0254, "inch": 0.0254, "ft": 0.3048,
-}
-
-
 def unit_scale(units, what):
-    """Metres per ``units``; raises naming ``what`` for an unknown unit."""
-    key = str(units).strip().lower() if units is not None else "m"
-    if key not in UNIT_SCALE:
-        known = ", ".join(sorted({"m", "dm", "cm", "mm", "um", "in", "ft"}))
-        raise ShapesilError(f"{what}: unknown length unit {units!r} (known: {known})")
-    return UNIT_SCALE[key]
+    """Metres per ``units``; raises naming ``what`` for an unknown unit (one table: fileformats.LENGTH_UNITS)."""
+    return metres_per("m" if units is None else units, what)
 
 
 # --- closed-form moments ----------------------------------------------------------
@@ -193,15 +182,21 @@ def union_mesh(X, resolution=DEFAULT_RESOLUTION, frame_from_world=None, scale=1.
 
 
 def _mesh_bytes(mesh, ext):
+    """The mesh file's bytes, each marked as shapesil's (``MESH_MARK``: a PLY comment, the STL header,
+    an OBJ comment, the glTF generator), so that ``--overwrite`` knows the file is an export's."""
+    mark = MESH_MARK.encode()
     if ext == ".ply":
-        return mesh.export(file_type="ply", encoding="binary")
+        data = mesh.export(file_type="ply", encoding="binary")
+        first = data.index(b"\n", data.index(b"\nformat ") + 1) + 1
+        return data[:first] + b"comment " + mark + b"\n" + data[first:]
     if ext == ".stl":
-        return mesh.export(file_type="stl")
+        data = mesh.export(file_type="stl")
+        return mark.ljust(80, b" ") + data[80:]  # the binary STL's free 80-byte header
     if ext == ".obj":
         text = mesh.export(file_type="obj", include_normals=False, include_texture=False)
-        return text.encode() if isinstance(text, str) else text
+        return b"# " + mark + b"\n" + (text.encode() if isinstance(text, str) else text)
     if ext == ".glb":
-        return mesh.export(file_type="glb")
+        return mesh.export(file_type="glb", tree_postprocessor=lambda tree: tree["asset"].update(generator=MESH_MARK))
     raise ShapesilError(f"unsupported mesh format {ext!r}")
 
 
@@ -370,7 +365,7 @@ def run_export(superquadric_path, out_path, resolution=DEFAULT_RESOLUTION, frame
             raise ShapesilError(f"{out_path}: {ext} files are in metres; --units does not apply")
         out_units = "m"
     else:
-        out_units = units or src_units
+        out_units = normalise_units(units, "--units") if units else src_units
     scale = src_scale / unit_scale(out_units, "--units") if out_units != src_units else 1.0
     if ext != ".urdf" and (mass is not None or density is not None):
         raise ShapesilError(f"{out_path}: --mass and --density apply to .urdf only")
@@ -378,7 +373,8 @@ def run_export(superquadric_path, out_path, resolution=DEFAULT_RESOLUTION, frame
     if ext == ".urdf" and len(X) > 1:
         targets += urdf_part_paths(out_path, len(X))
     for t in targets:
-        check_output(t, overwrite, inputs=[superquadric_path])
+        kind = "urdf" if t.suffix.lower() == ".urdf" else "mesh"
+        check_output(t, overwrite, inputs=[superquadric_path], command="export", writes=(kind, (t.suffix.lower(),)))
     for k, x in enumerate(X):
         check_exportable(x, superquadric_path if len(X) == 1 else f"{superquadric_path}: parts[{k}]")
     if len(X) > 1:

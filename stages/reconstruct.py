@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from stages.carve import CarveOptions, StepProgress, carve_outlines, cloud_comment, log_carve, prepare_outlines
+from stages.carve import (CarveOptions, StepProgress, carve_outlines, choose_object, cloud_comment, log_carve,
+                          prepare_outlines, silhouettes_given)
 from stages.confidence import quality_block, quality_warnings
 from stages.errors import ShapesilError
 from stages.fit import FitOptions, fit_points, log_fit
@@ -43,6 +44,8 @@ from stages.stage_options import option
 
 log = logging.getLogger("shapesil")
 
+# what fit writes: a superquadric file, named .json
+SUPERQUADRIC_OUTPUT = ("superquadric", (".json",))
 REFINE_COST_UNITS = "px (RMS signed distance of silhouette boundary points to the outline)"
 
 
@@ -93,14 +96,16 @@ def _masks_for(viewset, options, progress=None):
     if not all(s or i for s, i in zip(have_sil, have_img)):
         missing = [v.name for v, s, i in zip(viewset.views, have_sil, have_img) if not (s or i)]
         raise ShapesilError(f"{viewset.path}: view(s) {', '.join(missing)} have neither a silhouette nor an image")
-    from stages.segment import cameras_of, check_silhouettes, load_backgrounds, segment_images
+    from stages.segment import cameras_of, check_silhouettes, load_backgrounds, log_segment, segment_images
 
     names = [v.name for v in viewset.views]
     seg = options.segment
     backgrounds = load_backgrounds(seg.background, viewset.views)
+    t0 = time.perf_counter()
     masks, notes = segment_images([v.load_image() for v in viewset.views], seg.method, seg.method_options(),
                                   backgrounds, names, progress=StepProgress(progress, "segment"),
                                   cameras=cameras_of(viewset))
+    log_segment(seg.method, names, masks, notes, time.perf_counter() - t0)
     return masks, True, list(notes) + [str(w) for w in check_silhouettes(masks, names)]
 
 
@@ -183,28 +188,36 @@ def _largest_first(X):
     return X[np.argsort([-sq.volume_of(x) for x in X], kind="stable")]
 
 
-def reconstruct_viewset(viewset, options=None, masks=None, progress=None):
+def reconstruct_viewset(viewset, options=None, masks=None, progress=None, exact=None):
     """The whole chain in memory; returns a ReconstructResult.
 
     ``progress``, if given, is called as ``progress(step, i, n, label)`` during
-    steps that run longer than a second (segment, carve, refine)."""
+    steps that run longer than a second (segment, carve, refine). ``exact``: the
+    silhouettes are given, not segmented, so the carve is tight (default:
+    ``carve.silhouettes_given``: read from a views.json no segmentation wrote)."""
     opt = options or ReconstructOptions()
     t = {}
     t0 = time.perf_counter()
     segmented, seg_warnings = False, []
+    if exact is None:
+        exact = silhouettes_given(viewset, masks)
     if masks is None:
         masks, segmented, seg_warnings = _masks_for(viewset, opt, progress)
+    exact = exact and not segmented
     t["load_or_segment"] = time.perf_counter() - t0
     if len(masks) < 2:
         raise ShapesilError(f"{viewset.path or 'views'}: need at least two views with silhouettes, got {len(masks)}")
     plane = support_plane_of(viewset, opt)
     calibration = calibration_of(viewset)
     t1 = time.perf_counter()
+    masks, several = choose_object(masks, viewset.views, opt.carve.object, opt.carve.min_blob)
+    if several:
+        seg_warnings = [several] + seg_warnings
     outlines, poses, warnings = prepare_outlines(viewset, opt.carve, masks)
     warnings = seg_warnings + warnings
     points, carve_info = carve_outlines(outlines, poses, opt.carve, plane=plane,
                                         tolerance_px=carve_tolerance(calibration, viewset.views),
-                                        progress=StepProgress(progress, "carve"))
+                                        progress=StepProgress(progress, "carve"), exact=exact)
     warnings += carve_info.pop("warnings")
     t["carve"] = time.perf_counter() - t1
     log_carve(carve_info, len(points), t["carve"])
@@ -250,15 +263,15 @@ def fit_block(result, options, views_ref=None):
     return block
 
 
-def run_reconstruct(views_path, out_dir, options=None, overwrite=False, progress=None):
+def run_reconstruct(views_path, out_dir, options=None, overwrite=False, progress=None, replaces=()):
     """views.json -> OUT_DIR/{cloud.ply, superquadric.json}; returns the superquadric document."""
     opt = options or ReconstructOptions()
     out_dir = Path(out_dir)
     viewset = read_views(views_path)
-    check_output(out_dir, overwrite, folder=True, inputs=viewset.files())
+    check_output(out_dir, overwrite, folder=True, inputs=viewset.files(), command="reconstruct", replaces=replaces)
     result = reconstruct_viewset(viewset, opt, progress=progress)
     truth = truth_of(viewset)
-    with atomic_dir(out_dir, overwrite, command="reconstruct") as tmp:
+    with atomic_dir(out_dir, overwrite, command="reconstruct", replaces=replaces) as tmp:
         views_file = viewset.path
         if result.masks is not None:  # segmented here: keep the silhouettes beside the result
             from stages.segment import mask_filenames
@@ -312,7 +325,7 @@ def run_fit(cloud_path, output, views_path=None, options=None, overwrite=False, 
     """
     opt = options or ReconstructOptions()
     surf = surface or SurfaceFitOptions()
-    check_output(output, overwrite, inputs=[cloud_path, views_path])
+    check_output(output, overwrite, inputs=[cloud_path, views_path], command="fit", writes=SUPERQUADRIC_OUTPUT)
     say = _Progress(progress)
     points, meta, ply_views = read_cloud(cloud_path)
     say(f"read {len(points)} points from {cloud_path}")
@@ -320,7 +333,7 @@ def run_fit(cloud_path, output, views_path=None, options=None, overwrite=False, 
     kind, why = cloud_kind(surf.cloud, meta)
     viewset = read_views(views_path) if views_path is not None else None
     if viewset is not None:
-        check_output(output, overwrite, inputs=viewset.files())
+        check_output(output, overwrite, inputs=viewset.files(), command="fit", writes=SUPERQUADRIC_OUTPUT)
     if viewset is not None and meta and viewset.units != units:
         raise ShapesilError(f"{viewset.path}: units {viewset.units!r} differ from the cloud's {units!r} ({cloud_path})")
     masks = [v.load_silhouette() for v in viewset.views] if viewset is not None else None

@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -734,9 +735,12 @@ def agree_across_views(images, masks, cameras, holes="fill", notes=None, names=N
             break
         h, score, regions, masks = best
         if notes is not None:
-            notes.append(f"view {(names or list(range(n)))[h]!r}: its silhouette disagreed with the other views' "
-                         "cameras and was searched for "
-                         f"again inside their visual hull (every view now agrees to {min(score):.2f})")
+            notes.append(f"view {(names or list(range(n)))[h]!r}: its silhouette lay outside the other views' "
+                         "visual hull (a distractor, or another object: several may be in view) and was searched "
+                         f"for again inside it, so the object the other views agree on was taken (every view now "
+                         f"agrees to {min(score):.2f}); to choose among several objects, give their silhouettes "
+                         "(or use --segment-method nonblack or color, which keep every part) and --object "
+                         "largest|nearest|X,Y,Z")
     # what is left sticking out of the others' hull (a blob merged with the object) is cut off, at half
     # the margin: the others' hull only ever over-estimates where the object is
     for i in range(n):
@@ -865,6 +869,16 @@ def segment_images(images, method="auto", options=None, backgrounds=None, names=
 
 # --- files -----------------------------------------------------------------------------------
 
+def log_segment(method, names, masks, notes, seconds):
+    """-v: what the segmentation decided and how long it took; -vv: each view's silhouette."""
+    log.info("segment: %d silhouette(s) by %s, %d remark(s)%s, %.0f ms", len(masks), method, len(notes),
+             "" if not notes else f" ({notes[0]}{' ...' if len(notes) > 1 else ''})", 1000 * seconds)
+    for name, m in zip(names, masks):
+        ys, xs = np.nonzero(m)
+        box = f"x {xs.min()}-{xs.max()}, y {ys.min()}-{ys.max()}" if len(xs) else "empty"
+        log.debug("segment: view %r: %d px (%.1f%% of the frame), %s", name, len(xs), 100 * len(xs) / m.size, box)
+
+
 def mask_filenames(names):
     """One distinct, filesystem-safe PNG name per view."""
     return safe_file_names(names, ".png")
@@ -889,7 +903,7 @@ def load_backgrounds(background, views):
         raise ShapesilError(f"{path}: no such file or folder (background)")
     for v, img in zip(views, out):
         if (img.shape[1], img.shape[0]) != (v.camera.width, v.camera.height):
-            raise ShapesilError(f"{background}: background is {img.shape[1]}x{img.shape[0]} but view {v.name!r}'s camera is "
+            raise ShapesilError(f"{background}: background is {img.shape[1]}x{img.shape[0]} but the camera of view {v.name!r} is "
                                 f"{v.camera.width}x{v.camera.height}")
     return out
 
@@ -912,7 +926,8 @@ def run_segment(views_path, out_dir, options=None, overwrite=False, progress=Non
     viewset = read_views(views_path)
     if not viewset.views:
         raise ShapesilError(f"{viewset.path}: has no views")
-    check_output(out_dir, overwrite, folder=True, inputs=viewset.files() + ([background] if background else []))
+    check_output(out_dir, overwrite, folder=True, inputs=viewset.files() + ([background] if background else []),
+                 command="segment")
     images = []
     for v in viewset.views:
         if v.image is None:
@@ -923,7 +938,9 @@ def run_segment(views_path, out_dir, options=None, overwrite=False, progress=Non
         raise ShapesilError("--background is only used by the auto method")
     names = [v.name for v in viewset.views]
     log.info("segmenting %d view(s) of %s with method %s", len(images), viewset.path, method)
+    t0 = time.perf_counter()
     masks, notes = segment_images(images, method, opts, backgrounds, names, progress, cameras_of(viewset))
+    log_segment(method, names, masks, notes, time.perf_counter() - t0)
     warnings = check_silhouettes(masks, names)
     files = mask_filenames(names)
     with atomic_dir(out_dir, overwrite, command="segment") as tmp:

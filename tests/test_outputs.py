@@ -141,7 +141,10 @@ def test_a_folder_of_someone_elses_files_is_never_written_into(cap, tmp_path):
     docs = tmp_path / "Documents"
     docs.mkdir()
     (docs / "thesis.docx").write_text("years of work")
-    failed(run("reconstruct", cap, "-o", docs), "already exists and is not empty")
+    # the first answer is the last: no hint to --overwrite that --overwrite would then refuse
+    r = run("reconstruct", cap, "-o", docs)
+    failed(r, "holds files shapesil did not write (thesis.docx); choose a new or empty folder")
+    assert "--overwrite" not in r.output
     failed(run("reconstruct", cap, "-o", docs, "--overwrite"), "holds files shapesil did not write")
     assert sorted(os.listdir(docs)) == ["thesis.docx"]
     empty = tmp_path / "empty"
@@ -208,3 +211,129 @@ def test_stale_temporaries_of_a_killed_run_are_cleaned(cap, tmp_path):
     assert run("reconstruct", cap, "-o", tmp_path / "out", "-q").exit_code == 0
     assert not stale.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "p"]
+
+
+# --- one overwrite rule, everywhere ------------------------------------------------------------
+
+@pytest.fixture
+def rec(cap, tmp_path):
+    """A reconstruct output folder (cloud.ply, superquadric.json, its manifest)."""
+    out = tmp_path / "rec"
+    assert run("reconstruct", cap, "-o", out, "-q", "--no-refine").exit_code == 0
+    return out
+
+
+def test_overwrite_replaces_a_single_file_only_when_shapesil_wrote_it_as_this_commands_kind(rec, tmp_path):
+    notes = tmp_path / "notes.txt"
+    notes.write_text("my notes")
+    failed(run("fit", rec / "cloud.ply", "-o", notes, "--overwrite"),
+           "this command writes a superquadric file (.json); a name ending in '.txt' would say otherwise")
+    mine = tmp_path / "mine.json"
+    mine.write_text('{"mine": true}')
+    failed(run("fit", rec / "cloud.ply", "-o", mine, "--overwrite"), "shapesil did not write it")
+    assert notes.read_text() == "my notes" and mine.read_text() == '{"mine": true}'
+    before = tree(rec)
+    failed(run("export", rec / "superquadric.json", "-o", rec / "cloud.ply", "--overwrite"),
+           "is a shapesil cloud file, not the mesh file this command writes")
+    failed(run("fit", rec / "cloud.ply", "-o", rec / "superquadric.json", "--overwrite"),
+           "shapesil reconstruct wrote it (its folder's manifest says so)")
+    assert tree(rec) == before
+    own = tmp_path / "sq.json"
+    assert run("fit", rec / "cloud.ply", "-o", own, "-q").exit_code == 0
+    assert run("fit", rec / "cloud.ply", "-o", own, "-q", "--overwrite").exit_code == 0  # its own: replaced
+
+
+def test_a_folder_another_command_wrote_is_not_this_commands_to_overwrite(rec):
+    before = tree(rec)
+    r = run("simulate", PROJECT / "sample_data" / "box.scene.json", "-o", rec, "--overwrite")
+    failed(r, "holds the output of shapesil reconstruct, which this command (simulate) does not replace")
+    r = run("simulate", PROJECT / "sample_data" / "box.scene.json", "-o", rec)
+    failed(r, "holds the output of shapesil reconstruct")
+    assert "--overwrite" not in r.output.split("Error:")[-1]
+    assert tree(rec) == before
+
+
+def test_make_sample_data_rerenders_the_shipped_samples(tmp_path):
+    shutil.copytree(PROJECT / "sample_data", tmp_path / "sample_data")
+    before = tree(tmp_path / "sample_data" / "box")
+    r = run("-q", "simulate", tmp_path / "sample_data" / "box.scene.json", "-o", tmp_path / "sample_data" / "box",
+            "--overwrite")
+    assert r.exit_code == 0, r.output
+    assert tree(tmp_path / "sample_data" / "box") == before  # the same render, the same manifest
+
+
+def test_after_make_demo_the_first_help_example_is_not_a_dead_end(cap, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert run("-q", "reconstruct", cap, "-o", "out/demo", "--overwrite").exit_code == 0  # make demo
+    r = run("reconstruct", cap / "views.json", "-o", "out/")
+    failed(r, "use --overwrite")
+    r = run("-q", "reconstruct", cap / "views.json", "-o", "out/", "--overwrite")  # the hint works
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "out" / "superquadric.json").is_file() and (tmp_path / "out" / "demo" / "cloud.ply").is_file()
+
+
+def test_batch_output_inside_its_input_is_refused(cap, tmp_path):
+    caps = cap.parent
+    failed(run("batch", caps, "-o", caps / "results"), "lies inside the input folder")
+    failed(run("batch", caps, "-o", caps), "is the folder this batch reads (ROOT)")
+    assert not (caps / "results").exists()
+
+
+# --- killed runs ----------------------------------------------------------------------------------
+
+def _start(args, tmp_path):
+    import subprocess
+    import sys
+
+    with open(tmp_path / "stderr.txt", "w") as log:  # the child has its own copy of the descriptor
+        proc = subprocess.Popen([sys.executable, "-m", "shapesil_cli.main", *map(str, args)],
+                                stdout=subprocess.DEVNULL, stderr=log, cwd=tmp_path)
+    return proc, tmp_path / "stderr.txt"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("how", ["SIGTERM", "SIGKILL"])
+def test_a_run_killed_before_it_wrote_its_outputs_leaves_nothing(cap, tmp_path, how):
+    import signal
+
+    from polling import wait_until
+
+    out = tmp_path / "out"
+    before = sorted(p.name for p in tmp_path.iterdir())
+    proc, err = _start(["reconstruct", cap, "-o", out, "--points", "3000000"], tmp_path)
+    try:  # a carve of three million points reports its progress: it is busy, nothing written yet
+        wait_until(lambda: "carve" in err.read_text() or proc.poll() is not None, timeout_s=120,
+                   what="the carve under way")
+        assert proc.poll() is None, err.read_text()
+        proc.send_signal(getattr(signal, how))
+        proc.wait(timeout=60)
+    finally:
+        proc.kill()
+    assert not out.exists()
+    left = sorted(p.name for p in tmp_path.iterdir() if p.name != "stderr.txt")
+    assert left == before, left  # no output, and no temporary either
+    assert "Traceback" not in err.read_text()
+
+
+@pytest.mark.slow
+def test_a_run_killed_after_it_wrote_its_outputs_is_fine(cap, tmp_path):
+    import signal
+
+    from polling import wait_until
+
+    out = tmp_path / "out"
+    # the grasp planning after reconstruct stands for "work after the outputs": kill reconstruct as soon as
+    # its outputs are there; they are complete (renamed into place whole) and every reader takes them
+    proc, err = _start(["reconstruct", cap, "-o", out, "--no-refine"], tmp_path)
+    try:
+        wait_until(lambda: (out / "superquadric.json").exists() or proc.poll() is not None, timeout_s=120,
+                   what="the outputs")
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=60)
+    finally:
+        proc.kill()
+    assert read_manifest(out)["reconstruct"] == sorted(["cloud.ply", "superquadric.json"])
+    read_json(out / "superquadric.json", "superquadric")
+    r = run("evaluate", out / "superquadric.json")
+    assert r.exit_code == 0, r.output
+    assert run("fit", out / "cloud.ply", "-o", tmp_path / "again.json", "-q").exit_code == 0

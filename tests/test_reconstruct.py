@@ -266,3 +266,112 @@ def test_hammer_lying_on_its_side_reconstructs_without_a_traceback(tmp_path):
     result = reconstruct_viewset(read_views(views))
     assert result.params.shape == (11,) and np.all(np.isfinite(result.params))
     assert np.isfinite(result.refine_info["residual_px"]["rms_after"])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, vf_at_most, iou_at_least", [("prism", 1.09, 0.915), ("cube", 1.075, 0.925)])
+def test_the_thesis_path_on_given_silhouettes_reproduces_table1(tmp_path, name, vf_at_most, iou_at_least):
+    """reconstruct --no-refine on a simulated capture's exact silhouettes carves tight, as the thesis does:
+    measured v_f prism 1.084, cube 1.069 (thesis Table 1: 1.077-1.092; with the tolerant carve 1.115, 1.110)."""
+    from stages.sim.simulate import scene_from_dict, simulate_capture
+
+    simulate_capture(scene_from_dict(thesis_table1(name)), tmp_path / "cap")
+    r = CliRunner().invoke(cli, ["-q", "reconstruct", str(tmp_path / "cap"), "-o", str(tmp_path / "out"), "--no-refine"])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(cli, ["evaluate", str(tmp_path / "out" / "superquadric.json")])
+    ev = json.loads(r.stdout)
+    print(f"\n{name}: thesis path on given silhouettes v_f = {ev['volume_fraction']:.3f}, IoU = {ev['iou']:.3f}")
+    assert 1.0 < ev["volume_fraction"] <= vf_at_most
+    assert ev["iou"] >= iou_at_least
+
+
+@pytest.fixture(scope="module")
+def ball_and_block(tmp_path_factory):
+    """A ball and a block half a metre apart, three views, the cameras nearer the ball."""
+    from stages.sim.simulate import scene_from_dict, simulate_capture
+
+    doc = {"format": "shapesil.scene/1", "units": "m",
+           "object": {"type": "union", "parts": [
+               {"type": "sphere", "radius": 0.04, "pose": {"position": [0.25, 0.0, 0.04]}},
+               {"type": "box", "size": [0.08, 0.06, 0.1],
+                "pose": {"position": [-0.25, 0.0, 0.05], "euler_zyz_deg": [20, 0, 0]}}]},
+           "camera": {"width": 640, "height": 480, "fov_deg": 60},
+           "views": [{"azimuth_deg": a, "elevation_deg": 35.26, "distance": 0.9, "focus": [0.15, 0, 0.05]}
+                     for a in (10, 130, 250)],
+           "render": {"style": "plain", "background": [0, 0, 0], "seed": 0}}
+    cap = tmp_path_factory.mktemp("two") / "cap"
+    simulate_capture(scene_from_dict(doc), cap)
+    return cap
+
+
+@pytest.mark.parametrize("rule, x_near, named", [("largest", -0.25, "--object largest"),
+                                                 ("nearest", 0.25, "--object nearest"),
+                                                 ("0.2,0.1,0", 0.25, "--object 0.2,0.1,0")])
+def test_several_objects_in_view_are_said_and_the_rule_picks_one(ball_and_block, tmp_path, rule, x_near, named):
+    out = tmp_path / "out"
+    r = CliRunner().invoke(cli, ["reconstruct", str(ball_and_block), "-o", str(out), "--no-refine", "--object", rule])
+    assert r.exit_code == 0, r.output
+    assert "warning: 2 separate objects are in view; reconstructed the one at" in r.stderr
+    assert named in r.stderr and "choose another with --object largest|nearest|X,Y,Z" in r.stderr
+    doc = json.loads((out / "superquadric.json").read_text())
+    assert doc["parts"][0]["params"]["px"] == pytest.approx(x_near, abs=0.01)
+    assert any("2 separate objects" in w for w in doc["fit"]["warnings"])
+
+
+def test_the_object_option_is_shared_and_checked(ball_and_block, tmp_path):
+    r = CliRunner().invoke(cli, ["carve", str(ball_and_block), "-o", str(tmp_path / "c.ply"), "--object", "nearest"])
+    assert r.exit_code == 0 and "2 separate objects are in view" in r.stderr, r.output
+    pts = read_cloud_points(tmp_path / "c.ply")
+    assert np.all(pts[:, 0] > 0.1)  # the ball's alone
+    r = CliRunner().invoke(cli, ["reconstruct", str(ball_and_block), "-o", str(tmp_path / "o"), "--object", "bag"])
+    assert r.exit_code == 2 and "expected largest, nearest or X,Y,Z" in r.output
+    assert "--object" in CliRunner().invoke(cli, ["batch", "--help"]).output
+
+
+def read_cloud_points(path):
+    from stages.formats.fileformats import read_cloud
+
+    return read_cloud(path)[0]
+
+
+def test_each_stage_says_what_it_decided_and_how_long_at_v_and_more_at_vv(tmp_path):
+    from stages.sim.simulate import scene_from_dict, simulate_capture
+
+    cap = tmp_path / "cap"
+    simulate_capture(scene_from_dict(thesis_table1("cube", camera={"width": 320, "height": 240, "fov_deg": 50})), cap)
+    doc = json.loads((cap / "views.json").read_text())
+    for v in doc["views"]:
+        del v["silhouette"]  # images only: reconstruct segments them
+    (cap / "views.json").write_text(json.dumps(doc))
+    stages = ("segment", "carve", "fit", "refine", "quality")
+    v1 = CliRunner().invoke(cli, ["-v", "reconstruct", str(cap), "-o", str(tmp_path / "a")])
+    assert v1.exit_code == 0, v1.output
+    for stage in stages:
+        line = next((x for x in v1.stderr.splitlines() if x.startswith(f"INFO: {stage}:")), None)
+        assert line is not None and " ms" in line, (stage, v1.stderr)
+    v2 = CliRunner().invoke(cli, ["-vv", "reconstruct", str(cap), "-o", str(tmp_path / "b")])
+    assert v2.exit_code == 0, v2.output
+    for stage in ("segment", "carve", "fit", "refine"):
+        assert any(x.startswith(f"DEBUG: {stage}:") for x in v2.stderr.splitlines()), (stage, v2.stderr)
+
+
+def test_views_that_each_show_another_object_are_told(tmp_path):
+    """view_00 sees only the ball, the other two only the block (as when each view's segmentation picked
+    another of two objects): the carve says the views may not show the same object."""
+    import shutil
+
+    from stages.sim.simulate import scene_from_dict, simulate_capture
+
+    parts = {"ball": {"type": "sphere", "radius": 0.04, "pose": {"position": [0.25, 0.0, 0.04]}},
+             "block": {"type": "box", "size": [0.08, 0.06, 0.1], "pose": {"position": [-0.25, 0.0, 0.05]}}}
+    for name, obj in parts.items():
+        simulate_capture(scene_from_dict({
+            "format": "shapesil.scene/1", "units": "m", "object": obj,
+            "camera": {"width": 640, "height": 480, "fov_deg": 60},
+            "views": [{"azimuth_deg": a, "elevation_deg": 35.26, "distance": 0.9, "focus": [0.15, 0, 0.05]}
+                      for a in (10, 130, 250)]}), tmp_path / name)
+    shutil.copy(tmp_path / "ball" / "silhouettes" / "view_00.png", tmp_path / "block" / "silhouettes" / "view_00.png")
+    r = CliRunner().invoke(cli, ["carve", str(tmp_path / "block"), "-o", str(tmp_path / "c.ply")])
+    assert "the views' silhouettes may not show the same object" in r.stderr, r.output
+    r = CliRunner().invoke(cli, ["carve", str(tmp_path / "ball"), "-o", str(tmp_path / "d.ply")])
+    assert r.exit_code == 0 and "may not show the same object" not in r.stderr

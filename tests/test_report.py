@@ -298,8 +298,15 @@ def test_page_shows_confidence_meaning_per_view_iou_and_warnings(two_view_run, t
     assert f"confidence {quality['confidence']:.2f}" in page
     assert "What it means:" in page and "volumetric IoU with the true object is at least 0.9" in page  # the meaning
     assert f"view coverage {quality['view_coverage']:.6g}" in page
+    # what the confidence is now, and its inputs; not the agreement x coverage formula it no longer uses
+    assert f"confidence {quality['confidence']:.2f}</span> = the estimated probability that the volumetric IoU" in page
+    assert "agreement" not in page.split("<h2>Quality</h2>")[1].split("</p>")[0]
+    f = quality["features"]
+    assert f"worst view recall {f['worst_recall']:.6g}" in page and f"views {f['views']}" in page
+    assert f"second-worst view IoU {f['second_worst_view_iou']:.6g}" in page
     for name, iou in quality["view_iou"].items():                         # per-view IoU, the worst marked
         assert re.search(rf"<td class=\"l\">{name}( <span class=\"muted\">\(worst\)</span>)?</td><td>{iou:.4g}</td>", page), name
+        assert f"{name}: IoU {iou:.4f}, outline" in page                   # one number per view: the caption too
     assert f"{quality['worst_view']} <span class=\"muted\">(worst)</span>" in page
     assert f"Warnings ({len(warnings)})" in page
     for w in warnings:
@@ -601,3 +608,17 @@ def test_several_parts_each_in_its_colour_on_the_unions_outline(tmp_path):
     page = (out / "index.html").read_text()
     assert "volume of the union" in page and "part 1 (handle)" in page
     assert (out / "cloud.png").is_file()
+
+
+def test_a_failed_datasets_error_is_shown_beside_its_name():
+    """The error sits in the status column, where the eye lands, not only in the last (off-screen) column."""
+    entries = [{"row": {"name": "bad", "status": "failed", "error": "views.json: unknown key 'silhoutte'"},
+                "page": None, "thumb": None, "confidence": None, "warnings": []},
+               {"row": {"name": "good", "status": "ok", "params": {}}, "page": None, "thumb": None,
+                "confidence": 0.9, "warnings": []}]
+    page = rp.batch_index_html({"counts": {"failed": 1, "ok": 1}}, entries, None, "batch")
+    row = page.split('<tr class="failed">')[1].split("</tr>")[0]
+    cells = row.split("</td>")
+    assert "failed: <span class=\"err\">views.json: unknown key &#x27;silhoutte&#x27;</span>" in cells[2]
+    assert "estimated probability that the volumetric IoU is 0.9 or more" in page
+    assert "0.85 or worse" not in page

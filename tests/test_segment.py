@@ -334,7 +334,7 @@ def capture(tmp_path_factory):
     doc = json.loads(path.read_text())
     for v in doc["views"]:
         v["robot"] = {"base_from_flange": "kept"}
-    doc["note"] = "top-level keys are kept too"
+    doc["x-note"] = "a key of its own (x-) is kept too"
     path.write_text(json.dumps(doc))
     return path
 
@@ -361,7 +361,7 @@ def test_cli_segments_a_capture(capture, tmp_path):
     doc = json.loads((out / "views.json").read_text())
     assert doc["segment"]["method"] == "auto" and doc["segment"]["options"]["holes"] == "fill"
     assert doc["segment"]["source"] == "../capture/views.json"
-    assert doc["note"] == "top-level keys are kept too"
+    assert doc["x-note"] == "a key of its own (x-) is kept too"
     for v, d in zip(vs.views, doc["views"]):
         assert d["silhouette"] == f"{v.name}.png" and d["image"] == f"../capture/images/{v.name}.png"
         assert d["robot"] == {"base_from_flange": "kept"}
@@ -447,7 +447,7 @@ def test_cli_background_images(capture, tmp_path):
     small = tmp_path / "small.png"
     write_image(small, np.zeros((10, 10, 3), np.uint8))
     r = invoke(views, "-o", tmp_path / "x", "--background", small)
-    assert r.exit_code == 1 and "background is 10x10 but view 'view_00'" in r.output
+    assert r.exit_code == 1 and "background is 10x10 but the camera of view 'view_00' is 320x240" in r.output
     folder = tmp_path / "empty"
     folder.mkdir()
     r = invoke(views, "-o", tmp_path / "x", "--background", folder)
@@ -535,7 +535,7 @@ def test_a_distractor_taken_for_the_object_is_found_again_inside_the_others_hull
     got = agree_across_views(images, masks, cams, notes=notes, names=["a", "b", "c"])
     assert iou(got[0], exact[0]) > 0.94   # measured 0.947 (GrabCut inside the others' hull, realistic render)
     assert iou(got[1], exact[1]) > 0.99 and iou(got[2], exact[2]) > 0.99
-    assert any("view 'a': its silhouette disagreed" in n for n in notes)
+    assert any("view 'a': its silhouette lay outside the other views' visual hull" in n for n in notes)
 
 
 def test_a_blob_merged_with_the_object_is_cut_off(three_views):
