@@ -6,7 +6,6 @@ lie on."""
 
 from __future__ import annotations
 
-import itertools
 import json
 import math
 import shutil
@@ -22,20 +21,23 @@ from stages.formats.fileformats import read_json
 from stages.formats.viewset import read_views
 from stages.geometry import superquadric as sq
 from stages.geometry.poses import make_transform, rot_x, rot_z, zyz_to_matrix
-from stages.geometry.solids import Box, Cylinder, Ellipsoid, SuperquadricSolid
+from stages.geometry.solids import Box, Cylinder, Ellipsoid, SuperquadricSolid, Union
 from stages.sim.simulate import orthogonal_views, scene_from_dict, simulate_capture
+
+
+def signed_permutations():
+    """The 48 signed permutation matrices, built independently of
+    ``evaluate._signed_permutations``: the 24 rotations of the cube (scipy's
+    octahedral group) and each of them mirrored through the origin."""
+    from scipy.spatial.transform import Rotation
+
+    turns = np.rint(Rotation.create_group("O").as_matrix())
+    return [P for Q in turns for P in (Q, -Q)]
 
 
 def labellings():
     """The 24 proper signed permutations: every way to name a frame's axes."""
-    out = []
-    for perm in itertools.permutations(range(3)):
-        for signs in itertools.product((1.0, -1.0), repeat=3):
-            P = np.zeros((3, 3))
-            P[list(perm), [0, 1, 2]] = signs
-            if np.linalg.det(P) > 0:
-                out.append(P)
-    return out
+    return [P for P in signed_permutations() if np.linalg.det(P) > 0]
 
 
 def named(a, e, R, t, P):
@@ -367,3 +369,153 @@ def test_evaluate_a_truth_named_but_missing(small_capture, tmp_path):
     res = CliRunner().invoke(cli, ["evaluate", str(tmp_path / "out" / "superquadric.json")])
     assert res.exit_code == 1 and "truth.json" in res.stderr and len(res.stderr.strip().splitlines()) == 1
     assert "Traceback" not in res.output
+
+
+# --- the oracle of the renamings -----------------------------------------------------------------
+
+def test_the_renamings_are_the_signed_permutations_built_another_way():
+    """evaluate's 24 proper renamings (8 keeping z) are the rotations among the 48 signed
+    permutations that scipy's cube group and the point reflection make."""
+    def key(P):
+        return tuple(np.rint(P).astype(int).ravel())
+
+    every = signed_permutations()
+    assert len({key(P) for P in every}) == 48
+    assert all(sorted(np.abs(P).sum(axis=0)) == [1, 1, 1] and sorted(np.abs(P).sum(axis=1)) == [1, 1, 1] for P in every)
+    proper = {key(P) for P in every if np.linalg.det(P) > 0}
+    assert {key(P) for P in ev._signed_permutations(keep_z=False)} == proper and len(proper) == 24
+    keep_z = {key(P) for P in every if np.linalg.det(P) > 0 and abs(P[2, 2]) == 1}
+    assert {key(P) for P in ev._signed_permutations(keep_z=True)} == keep_z and len(keep_z) == 8
+
+
+# --- the metric: grid_iou and the volume fraction against known values ---------------------------
+# The recovered side is a superquadric; a box is its e1 = e2 -> 0 limit, and at e = 0.005 its volume is
+# within 3e-5 of the box's, far below the tolerances here. Measured errors of grid_iou on these cases at
+# 400 000 cells: under 4e-4 on the IoU, under 1e-3 on the volumes (one seeded point per cell).
+
+CELLS = 400_000
+SHARP = 0.005
+
+
+def box_sq(a, R, t):
+    return sq.from_pose(a, [SHARP, SHARP], R, t)
+
+
+@pytest.mark.parametrize("d", [0.0, 0.01, 0.03, 0.06])
+def test_iou_of_boxes_shifted_along_one_axis(d):
+    """Two 80 x 50 x 30 mm boxes (turned by R0) shifted by d along their x axis: IoU = (2a - d) / (2a + d)."""
+    a = np.array([0.04, 0.025, 0.015])
+    truth = Box(2 * a, make_transform(R0, T0))
+    iou, v_rec, v_true = ev.grid_iou(box_sq(a, R0, T0 + d * R0[:, 0]), truth, CELLS)
+    assert iou == pytest.approx((2 * a[0] - d) / (2 * a[0] + d), abs=1.5e-3)
+    assert v_rec == pytest.approx(np.prod(2 * a), rel=2e-3) and v_true == pytest.approx(np.prod(2 * a), rel=2e-3)
+
+
+def test_iou_of_nested_boxes_is_the_volume_ratio():
+    """A box inside another, off-centre: IoU = V_inner / V_outer, whichever side is the truth."""
+    outer, inner = np.array([0.05, 0.04, 0.03]), np.array([0.03, 0.02, 0.01])
+    off = R0 @ np.array([0.01, -0.015, 0.012])          # still inside: 0.03 + 0.01 <= 0.05, ...
+    ratio = np.prod(inner) / np.prod(outer)
+    iou, _, _ = ev.grid_iou(box_sq(inner, R0, T0 + off), Box(2 * outer, make_transform(R0, T0)), CELLS)
+    assert iou == pytest.approx(ratio, abs=1.5e-3)
+    iou, _, _ = ev.grid_iou(box_sq(outer, R0, T0), Box(2 * inner, make_transform(R0, T0 + off)), CELLS)
+    assert iou == pytest.approx(ratio, abs=1.5e-3)
+
+
+def test_iou_of_a_box_turned_45_degrees_about_its_square_axis():
+    """A box with a square section turned 45 deg about that axis against itself: the section's
+    intersection is a regular octagon, IoU = 1 / sqrt(2)."""
+    a = np.array([0.03, 0.03, 0.05])
+    truth = Box(2 * a, make_transform(R0, T0))
+    iou, _, _ = ev.grid_iou(box_sq(a, R0 @ rot_z(math.pi / 4), T0), truth, CELLS)
+    assert iou == pytest.approx(1 / math.sqrt(2), abs=1.5e-3)
+
+
+@pytest.mark.parametrize("r, d", [(0.03, 0.0), (0.05, 0.0), (0.05, 0.02), (0.05, 0.07)])
+def test_iou_and_volume_fraction_of_spheres(r, d):
+    """A sphere of radius r against the truth's of radius R = 0.05, centres d apart: concentric,
+    IoU = (r / R)^3; equal radii, the lens of the two, V = pi (4R + d)(2R - d)^2 / 12."""
+    R = 0.05
+    truth = Ellipsoid([R, R, R], make_transform(R0, T0), kind="sphere")
+    x = sq.from_pose([r, r, r], [1.0, 1.0], np.eye(3), T0 + d * np.array([0.6, 0.0, 0.8]))
+    if d == 0.0:
+        expected = (min(r, R) / max(r, R)) ** 3
+    else:
+        lens = math.pi * (4 * R + d) * (2 * R - d) ** 2 / 12
+        expected = lens / (2 * 4 / 3 * math.pi * R ** 3 - lens)
+    iou, v_rec, v_true = ev.grid_iou(x, truth, CELLS)
+    assert iou == pytest.approx(expected, abs=1.5e-3)
+    assert v_rec == pytest.approx(4 / 3 * math.pi * r ** 3, rel=2e-3)
+    assert v_true == pytest.approx(4 / 3 * math.pi * R ** 3, rel=2e-3)
+    m = ev.evaluate_params(x, truth, CELLS)
+    assert m["volume_fraction"] == pytest.approx((r / R) ** 3, rel=1e-9)  # analytic: no sampling in it
+    assert m["centre_error"] == pytest.approx(d, abs=1e-12)
+
+
+def test_volume_fraction_of_a_box_and_a_cylinder():
+    """v_f = V_recovered / V_true with the textbook volumes: 8 a1 a2 a3 for a box (the e -> 0 limit),
+    pi r^2 h for a cylinder (e1 -> 0, e2 = 1), 4/3 pi a1 a2 a3 for an ellipsoid."""
+    a = np.array([0.04, 0.025, 0.015])
+    box = Box(2 * a, make_transform(R0, T0))
+    x = box_sq(1.1 * a, R0, T0)
+    assert ev.evaluate_params(x, box, 100_000)["volume_fraction"] == pytest.approx(1.1 ** 3, rel=1e-4)
+    cyl = Cylinder(0.03, 0.1, make_transform(R0, T0))
+    x = sq.from_pose([0.03, 0.03, 0.05], [SHARP, 1.0], R0, T0)
+    assert ev.evaluate_params(x, cyl, 100_000)["volume_fraction"] == pytest.approx(1.0, rel=1e-3)
+    x = sq.from_pose([0.03, 0.03, 0.05], [1.0, 1.0], R0, T0)  # the ellipsoid inscribed in it
+    assert ev.evaluate_params(x, cyl, 100_000)["volume_fraction"] == pytest.approx(2 / 3, rel=1e-9)
+
+
+def test_iou_against_a_union_of_two_parts():
+    """The truth a union of two overlapping boxes (a plus sign seen from above), the recovered
+    superquadric one of them: IoU = V1 / (V1 + V2 - V_overlap); and the two parts apart: V1 / (V1 + V2)."""
+    bar1, bar2 = np.array([0.06, 0.015, 0.02]), np.array([0.015, 0.045, 0.02])
+    for gap, overlap in ((0.0, np.prod(2 * np.minimum(bar1, bar2))), (0.2, 0.0)):
+        T2 = T0 + gap * R0[:, 0]
+        truth = Union([Box(2 * bar1, make_transform(R0, T0)), Box(2 * bar2, make_transform(R0, T2))])
+        v1, v2 = np.prod(2 * bar1), np.prod(2 * bar2)
+        iou, _, v_true = ev.grid_iou(box_sq(bar1, R0, T0), truth, CELLS)
+        assert iou == pytest.approx(v1 / (v1 + v2 - overlap), abs=1.5e-3), gap
+        assert v_true == pytest.approx(v1 + v2 - overlap, rel=2e-3)
+
+
+def independent_sq_inside(x, p):
+    """The superquadric's inside test written from its definition (Barr; the thesis), not from
+    ``superquadric``: world_from_sq = Rz(phi) Ry(theta) Rz(psi) (scipy's intrinsic "ZYZ")."""
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_euler("ZYZ", x[5:8]).as_matrix()
+    q = (np.asarray(p) - x[8:11]) @ R            # rows: R.T @ (p - t)
+    a1, a2, a3, e1, e2 = x[:5]
+    f = (np.abs(q[:, 0] / a1) ** (2 / e2) + np.abs(q[:, 1] / a2) ** (2 / e2)) ** (e2 / e1) + np.abs(q[:, 2] / a3) ** (2 / e1)
+    return f <= 1.0
+
+
+def test_grid_iou_agrees_with_an_independent_monte_carlo():
+    """A general superquadric against a tilted cylinder it half covers: grid_iou's IoU and volumes
+    within four standard errors of a plain Monte Carlo over a box that holds both, whose inside tests
+    are written here from the definitions."""
+    x = np.array([0.035, 0.022, 0.05, 0.6, 1.4, 0.4, 0.9, -0.3, 0.61, 0.11, 0.06])
+    R_c = zyz_to_matrix(-0.5, 0.7, 0.2)
+    cyl = Cylinder(0.028, 0.11, make_transform(R_c, T0))
+    iou, v_rec, v_true = ev.grid_iou(x, cyl, CELLS)
+    rng = np.random.default_rng(2026)
+    lo, hi = T0 - 0.08, T0 + 0.08
+    n = 2_000_000
+    p = lo + rng.random((n, 3)) * (hi - lo)
+    q = (p - T0) @ R_c
+    in_cyl = (q[:, 0] ** 2 + q[:, 1] ** 2 <= 0.028 ** 2) & (np.abs(q[:, 2]) <= 0.055)
+    in_sq = independent_sq_inside(x, p)
+    assert not in_cyl[(np.abs(p - T0) > 0.079).any(axis=1)].any()    # the box holds both
+    assert not in_sq[(np.abs(p - T0) > 0.079).any(axis=1)].any()
+    n_union = np.count_nonzero(in_cyl | in_sq)
+    mc = np.count_nonzero(in_cyl & in_sq) / n_union
+    assert 0.2 < mc < 0.8                                             # a case that tests something
+    se = math.sqrt(mc * (1 - mc) / n_union)
+    assert abs(iou - mc) < 4 * se + 1e-3
+    box_volume = float(np.prod(hi - lo))
+    for v, inside in ((v_rec, in_sq), (v_true, in_cyl)):
+        share = np.count_nonzero(inside) / n
+        assert abs(v - share * box_volume) < 4 * box_volume * math.sqrt(share * (1 - share) / n) + 1e-3 * v
+    assert v_true == pytest.approx(math.pi * 0.028 ** 2 * 0.11, rel=2e-3)
+    assert v_rec == pytest.approx(sq.volume_of(x), rel=2e-3)
