@@ -11,6 +11,7 @@ from stages.geometry.poses import (
     format_e6pos,
     invert,
     look_at,
+    make_transform,
     matrix_to_abc,
     matrix_to_e6pos,
     matrix_to_zyz,
@@ -98,3 +99,40 @@ def test_check_rigid_rejects_bad_matrices():
         check_rigid(bad, "pose")
     with pytest.raises(ShapesilError, match="not a 4x4 matrix of numbers"):
         check_rigid([["a"] * 4] * 4, "pose")
+
+
+def test_e6pos_convention_against_scipy_and_worked_examples():
+    """KUKA's A, B, C are intrinsic Z, Y', X'' turns in degrees (R = Rz(A) Ry(B) Rx(C)), checked
+    against scipy's ``Rotation.from_euler("ZYX", [A, B, C], degrees=True)``, which shares no code
+    with geometry.poses, and against matrices worked by hand. The robot client and the simulated
+    controller both read and write poses through these two functions."""
+    from scipy.spatial.transform import Rotation
+
+    # worked by hand: C = 180 turns the flange's z to point down (the usual tool-down pose), y flips too
+    T = e6pos_to_matrix({"X": 500.0, "Y": -200.0, "Z": 800.0, "A": 0.0, "B": 0.0, "C": 180.0}, 0.001)
+    assert np.allclose(T, [[1, 0, 0, 0.5], [0, -1, 0, -0.2], [0, 0, -1, 0.8], [0, 0, 0, 1]], atol=1e-12)
+    # A = 90 then C = 90: Rz(90) = [[0,-1,0],[1,0,0],[0,0,1]], Rx(90) = [[1,0,0],[0,0,-1],[0,1,0]],
+    # product [[0,0,1],[1,0,0],[0,1,0]]: the flange's x along the base's y, y along z, z (the tool) along x
+    T = e6pos_to_matrix({"X": 0.0, "Y": 0.0, "Z": 0.0, "A": 90.0, "B": 0.0, "C": 90.0})
+    assert np.allclose(T[:3, :3], [[0, 0, 1], [1, 0, 0], [0, 1, 0]], atol=1e-12)
+    # B = 30 alone: Ry(30) = [[c, 0, s], [0, 1, 0], [-s, 0, c]], the tool tipped from z towards +x
+    c, s = math.sqrt(3) / 2, 0.5
+    T = e6pos_to_matrix({"X": 0.0, "Y": 0.0, "Z": 0.0, "A": 0.0, "B": 30.0, "C": 0.0})
+    assert np.allclose(T[:3, :3], [[c, 0, s], [0, 1, 0], [-s, 0, c]], atol=1e-12)
+    assert np.allclose(matrix_to_abc(T[:3, :3]), (0.0, 30.0, 0.0), atol=1e-12)
+    # the documented pose of a KR 6 (tool pointing down, turned 131 deg about the base's z)
+    f = parse_e6pos("{E6POS: X 284.99, Y -694.39, Z 41.25, A 131.43, B -0.02, C 179.99}")
+    T = e6pos_to_matrix(f)
+    assert np.allclose(T[:3, :3], Rotation.from_euler("ZYX", [131.43, -0.02, 179.99], degrees=True).as_matrix(), atol=1e-12)
+    assert T[2, 2] == pytest.approx(-1.0, abs=1e-6)                       # the tool points down
+    assert math.degrees(math.atan2(T[1, 0], T[0, 0])) == pytest.approx(131.43, abs=0.02)
+
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        abc = [rng.uniform(-180, 180), rng.uniform(-89.9, 89.9), rng.uniform(-180, 180)]
+        R = Rotation.from_euler("ZYX", abc, degrees=True).as_matrix()
+        T = e6pos_to_matrix(dict(X=1.0, Y=2.0, Z=3.0, A=abc[0], B=abc[1], C=abc[2]))
+        assert np.allclose(T[:3, :3], R, atol=1e-12)
+        assert np.allclose(matrix_to_abc(R), Rotation.from_matrix(R).as_euler("ZYX", degrees=True), atol=1e-7)
+        f = matrix_to_e6pos(make_transform(R, [0.1, 0.2, 0.3]), 0.001)
+        assert np.allclose([f["X"], f["Y"], f["Z"]], [100.0, 200.0, 300.0])
