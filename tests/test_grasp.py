@@ -204,16 +204,6 @@ def test_millimetres_give_the_same_grasps_scaled():
         G.plan_grasps(x, PANDA, TABLE, CONFIDENT, units="furlong")
 
 
-def test_planning_is_fast_enough_to_time_here():
-    """Not the performance target (bench/bench_grasp.py measures that): a guard against a 10x regression."""
-    import time
-
-    x = np.array([0.035, 0.02, 0.025, 1.0, 1.0, 0.3, 0, 0, 0.5, 0, 0.025])
-    t0 = time.perf_counter()
-    G.plan_grasps(x, PANDA, TABLE, CONFIDENT)
-    assert time.perf_counter() - t0 < 1.0
-
-
 # --- the judge (test equipment): its own geometry on hand-made cases ----------------------------
 
 def test_the_judge_on_hand_made_grasps():

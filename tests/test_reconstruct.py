@@ -34,14 +34,21 @@ def table1():
 REFINED_IOU_AT_LEAST = {"prism": 0.985, "cylinder": 0.987, "cube": 0.984, "sphere": 0.995}
 
 
+# the thesis method measured here (this test's print, exact silhouettes, the exact hull): (v_f, IoU); the
+# thesis's Table 1 reports v_f 1.077-1.092. The bounds are just outside these: v_f within 0.01, IoU 0.01 under
+THESIS_METHOD_MEASURED = {"prism": (1.084, 0.919), "cylinder": (1.172, 0.817), "cube": (1.069, 0.931),
+                          "sphere": (1.063, 0.923)}
+
+
 @pytest.mark.parametrize("name", list(THESIS_TABLE1))
 def test_thesis_method_alone_reproduces_table1(table1, name):
     sc, _, thesis = table1[name]
     ev = evaluate_params(thesis.thesis_params, sc.solid, CELLS)
     print(f"\n{name}: thesis method v_f = {ev['volume_fraction']:.3f} (thesis Table 1: {THESIS_TABLE1_VF[name]:.3f}, "
           f"range 1.077-1.092), IoU = {ev['iou']:.3f}")
-    assert ev["iou"] >= 0.75
-    assert 0.95 < ev["volume_fraction"] < 1.35
+    vf, iou = THESIS_METHOD_MEASURED[name]
+    assert ev["iou"] >= iou - 0.01
+    assert vf - 0.01 <= ev["volume_fraction"] <= vf + 0.01
 
 
 @pytest.mark.parametrize("name", list(THESIS_TABLE1))

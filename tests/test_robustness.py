@@ -117,7 +117,7 @@ def test_two_views_far_apart_see_enough_and_close_ones_give_a_bounded_result_and
     two = ViewSet(vs.views[:2], vs.units)           # 120 deg apart: every direction is seen across
     ev, r = iou_of(sc, two, masks[:2])
     assert r.quality["view_coverage"] > 0.5 and any("two views" in w for w in r.warnings)
-    assert ev["iou"] > 0.5
+    assert ev["iou"] >= 0.63                         # measured 0.651
     close = dict(doc)
     close["views"] = [dict(doc["views"][0]), dict(doc["views"][0], name="view_01", azimuth_deg=doc["views"][0]["azimuth_deg"] + 20)]
     sc, vs, masks = capture(close)                   # 20 deg apart: the depth along the line of sight is open
@@ -127,7 +127,7 @@ def test_two_views_far_apart_see_enough_and_close_ones_give_a_bounded_result_and
     assert any("leave the hull open" in w for w in r.warnings), r.warnings
     size = 2 * np.abs(sc.solid.equivalent_superquadric()[:3]).max()
     assert np.all(r.params[:3] < 2.0 * size)         # bounded (the shallow prior), if weak
-    assert ev["iou"] > 0.3
+    assert ev["iou"] >= 0.86                         # measured 0.883
 
 
 @pytest.mark.parametrize("kind, seed", [("box", 61), ("superquadric", 62)])
