@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/bench_realistic.py [--suite accuracy|confidence|tabletop] [--seeds held-out|tuning|700-723]
                                               [--limit N] [--jobs 2] [--fit]
+                                              [--pose-error prior|half|twice|heavy-tailed]
 
 ``--suite accuracy`` (default), each scene of ``stages/sim/realistic_suite.py``:
 realistic renders (clutter, shading, distractors, noise, JPEG), silhouettes by
@@ -11,7 +12,9 @@ IoU (the recovered centre moved onto the true one: shape and size alone), centre
 error as a fraction of the truth's largest half-extent, the confidence, the
 refinement's time; and the same images with the exact poses, so the cost of the
 pose error shows, and the renderer's exact silhouettes with the wrong poses, so
-what the pose error leaves with perfect silhouettes shows too. Targets (issue
+what the pose error leaves with perfect silhouettes shows too. ``--pose-error``
+makes the cameras' error other than the refinement's prior assumes: half or
+twice as large, or heavy-tailed (``realistic_suite.POSE_ERRORS``). Targets (issue
 11, held-out seeds): IoU mean >= 0.965, every scene >= 0.94; shape IoU mean >=
 0.985, every scene >= 0.97; centre error <= 3 % of the largest half-extent.
 
@@ -50,6 +53,9 @@ from stages.sim import realistic_suite as rs  # noqa: E402
 
 from seed_lists import parse_seeds  # noqa: E402  (bench/, beside this script)
 
+POSE_ERROR_TEXT = {"prior": "0.2 deg / 0.2 %", "half": "0.1 deg / 0.1 % (half the prior)",
+                   "twice": "0.4 deg / 0.4 % (twice the prior)",
+                   "heavy-tailed": "heavy-tailed, |Student-t(3)| over its median times 0.2 deg / 0.2 %"}
 TARGETS = {"iou_mean": 0.965, "iou_min": 0.94, "shape_mean": 0.985, "shape_min": 0.97, "centre_max": 0.03}
 SEEDS = {
     "accuracy": {"tuning": rs.TUNING_SEEDS, "held-out": rs.HELD_OUT_SEEDS},
@@ -60,9 +66,10 @@ SEEDS = {
 
 # --- accuracy --------------------------------------------------------------------------------
 
-def accuracy_seed(seed, exact_poses=True, views=3):
+def accuracy_seed(seed, exact_poses=True, views=3, pose_error="prior"):
+    deg, fraction, dof = rs.POSE_ERRORS[pose_error]
     t0 = time.perf_counter()
-    cap = rs.realistic_capture(seed, views=views)
+    cap = rs.realistic_capture(seed, views=views, angle_deg=deg, fraction=fraction, tail_dof=dof)
     t_render = time.perf_counter() - t0
     t0 = time.perf_counter()
     masks, _ = segment_images(cap.images, "auto", SegmentOptions().method_options(), cameras=cameras_of(cap.views))
@@ -72,7 +79,9 @@ def accuracy_seed(seed, exact_poses=True, views=3):
     r = reconstruct_viewset(cap.views, ReconstructOptions(), masks=masks)
     t_rec = time.perf_counter() - t0
     row = rs.accuracy_row(r.params, cap.scene.solid)
-    row.update({"seed": seed, "kind": cap.doc["suite"]["kind"], "colour": cap.doc["suite"]["colour"],
+    turns = [math.degrees(math.acos(np.clip((np.trace(a.world_from_camera[:3, :3].T @ b.world_from_camera[:3, :3]) - 1) / 2,
+                                            -1, 1))) for a, b in zip(cap.true_views.views, cap.views.views)]
+    row.update({"seed": seed, "camera_turns_deg": turns, "kind": cap.doc["suite"]["kind"], "colour": cap.doc["suite"]["colour"],
                 "confidence": r.quality["confidence"], "sil_iou_min": sil_iou, "t_render": t_render, "t_segment": t_seg,
                 "t_reconstruct": t_rec, "t_refine": r.timings.get("refine", 0.0),
                 "start": r.refine_info["start"] + (" [dogbox]" if r.refine_info.get("solver") == "dogbox" else "")})
@@ -87,10 +96,11 @@ def accuracy_seed(seed, exact_poses=True, views=3):
 
 def run_accuracy(seeds, args):
     print(f"realistic suite, {args.seeds} seeds ({len(seeds)} scenes): realistic renders, segment auto, "
-          f"poses off by 0.2 deg / 0.2 %, {args.views} views, default options")
+          f"poses off: {POSE_ERROR_TEXT[args.pose_error]} (the refinement's prior: 0.2 deg / 0.2 %), "
+          f"{args.views} views, default options")
     print(f"{'seed':>5} {'kind':<13}{'colour':<8}{'IoU':>7}{'shape':>7}{'centre%':>8}{'conf':>6}{'exact':>7}{'ex.sil':>7}"
           f"{'sil min':>8}{'refine ms':>10}  start")
-    rows = list(_each(accuracy_seed, [(s, not args.no_exact, args.views) for s in seeds], args.jobs, _print_accuracy))
+    rows = list(_each(accuracy_seed, [(s, not args.no_exact, args.views, args.pose_error) for s in seeds], args.jobs, _print_accuracy))
     iou = np.array([r["iou"] for r in rows])
     shape = np.array([r["shape_iou"] for r in rows])
     centre = np.array([r["centre_error_relative"] for r in rows])
@@ -110,6 +120,9 @@ def run_accuracy(seeds, args):
         print(f"exact silhouettes (same poses): IoU mean {es.mean():.4f}, min {es.min():.4f}; of the {int(low.sum())} "
               f"scene(s) under {TARGETS['iou_min']}, {int((low & (es < TARGETS['iou_min'])).sum())} are under it with "
               "the exact silhouettes too (the pose error alone)")
+    turns = np.concatenate([r["camera_turns_deg"] for r in rows])
+    print(f"cameras turned (the error given): median {np.median(turns):.2f} deg, p90 {np.percentile(turns, 90):.2f}, "
+          f"max {turns.max():.2f}")
     print(f"confidence: min {min(r['confidence'] for r in rows):.2f}")
     print(f"refine:     median {1000 * np.median(t_ref):.0f} ms, p90 {1000 * np.percentile(t_ref, 90):.0f} ms")
     ok = (iou.mean() >= TARGETS["iou_mean"] and iou.min() >= TARGETS["iou_min"] and shape.mean() >= TARGETS["shape_mean"]
@@ -280,6 +293,9 @@ def main():
     ap.add_argument("--no-exact", action="store_true", help="accuracy: skip the exact-pose comparison run")
     ap.add_argument("--views", type=int, default=3, help="accuracy: views per scene, spread evenly in azimuth "
                     "(the targets are for three)")
+    ap.add_argument("--pose-error", choices=tuple(rs.POSE_ERRORS), default="prior",
+                    help="accuracy: how far the cameras are off: as the refinement's prior assumes (0.2 deg / 0.2 %%), "
+                    "half or twice that, or heavy-tailed (Student-t, 3 degrees of freedom, median the prior)")
     ap.add_argument("--fit", action="store_true", help="confidence: refit the model on these seeds")
     ap.add_argument("--dump", metavar="FILE", help="write every row (with the confidence's features) as JSON")
     args = ap.parse_args()

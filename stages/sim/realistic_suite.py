@@ -42,6 +42,14 @@ from stages.sim.simulate import render_view, scene_from_dict
 
 POSE_ERROR_DEG = 0.2
 POSE_ERROR_FRACTION = 0.002
+# the pose-error conditions: the refinement's prior (``refine.DEFAULT_POSE_SIGMA``) assumes the first; in the
+# others it is wrong: every camera off by half or twice as much, or a heavy tail (each camera's turn and shift
+# scaled by |t| of a Student-t with 3 degrees of freedom over its median, 0.765: the typical camera off by the
+# prior, one in ten more than 2.4 times it, one in fifty more than 4.5 times). name -> (deg, fraction, t dof)
+POSE_ERRORS = {"prior": (POSE_ERROR_DEG, POSE_ERROR_FRACTION, None),
+               "half": (POSE_ERROR_DEG / 2, POSE_ERROR_FRACTION / 2, None),
+               "twice": (POSE_ERROR_DEG * 2, POSE_ERROR_FRACTION * 2, None),
+               "heavy-tailed": (POSE_ERROR_DEG, POSE_ERROR_FRACTION, 3)}
 # seeds the defaults were tuned on, and seeds nobody looked at while tuning (figures and tests use these)
 TUNING_SEEDS = tuple(range(0, 16))
 HELD_OUT_SEEDS = tuple(range(500, 524))
@@ -124,13 +132,22 @@ def _axis_angle(axis, angle):
     return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
 
 
-def pose_error(world_from_camera, rng, target, angle_deg=POSE_ERROR_DEG, fraction=POSE_ERROR_FRACTION):
+def pose_error(world_from_camera, rng, target, angle_deg=POSE_ERROR_DEG, fraction=POSE_ERROR_FRACTION, tail_dof=None):
     """The pose the pipeline is told: turned by ``angle_deg`` about the camera's own centre
-    (random axis) and moved by ``fraction`` of its distance to ``target`` (random direction)."""
+    (random axis) and moved by ``fraction`` of its distance to ``target`` (random direction).
+    With ``tail_dof`` the turn and the shift are each scaled by |t| / median |t| of a Student-t
+    with that many degrees of freedom (a heavy tail; the median camera is off by the magnitudes given)."""
     T = np.asarray(world_from_camera, float)
     dist = float(np.linalg.norm(T[:3, 3] - target))
-    dR = _axis_angle(rng.normal(size=3), math.radians(angle_deg))
+    axis = rng.normal(size=3)
     dt = rng.normal(size=3)
+    if tail_dof is not None:
+        from scipy.stats import t as student_t
+
+        median = float(student_t.ppf(0.75, tail_dof))
+        angle_deg *= abs(rng.standard_t(tail_dof)) / median
+        fraction *= abs(rng.standard_t(tail_dof)) / median
+    dR = _axis_angle(axis, math.radians(angle_deg))
     dt *= fraction * dist / np.linalg.norm(dt)
     return make_transform(dR @ T[:3, :3], T[:3, 3] + dt)
 
@@ -147,8 +164,9 @@ class RealisticCapture:
 
 
 def realistic_capture(seed, kind=None, views=3, obj=None, angle_deg=POSE_ERROR_DEG, fraction=POSE_ERROR_FRACTION,
-                      doc=None):
-    """Render one seed's scene (see the module docstring)."""
+                      doc=None, tail_dof=None):
+    """Render one seed's scene (see the module docstring); the pose error as ``pose_error`` takes it
+    (``POSE_ERRORS`` names the conditions)."""
     doc = doc or realistic_scene(seed, kind, views, obj)
     sc = scene_from_dict(doc)
     rng = np.random.default_rng(int(sc.render.get("seed", seed)))
@@ -161,7 +179,7 @@ def realistic_capture(seed, kind=None, views=3, obj=None, angle_deg=POSE_ERROR_D
     true_vs = ViewSet([View(n, sc.camera, T) for n, T in sc.poses], units=sc.units)
     err = np.random.default_rng(20_000 + seed)
     centre = sc.solid.centre
-    told = ViewSet([View(n, sc.camera, pose_error(T, err, centre, angle_deg, fraction)) for n, T in sc.poses],
+    told = ViewSet([View(n, sc.camera, pose_error(T, err, centre, angle_deg, fraction, tail_dof)) for n, T in sc.poses],
                    units=sc.units)
     return RealisticCapture(seed, sc, doc, images, masks, true_vs, told)
 
