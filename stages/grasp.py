@@ -197,12 +197,6 @@ def gripper_boxes(g, opening, back=0.0):
     ])
 
 
-def box_corners(box):
-    """(8, 3) corners of a [lo, hi] box."""
-    lo, hi = box
-    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-
-
 def clear_of_boxes(boxes, c, Rl, a, e, margin):
     """(M,) bool: the superquadric is clear of every box (separating-axis test, conservative).
 
@@ -242,10 +236,6 @@ def closing_directions(step_deg=22.5):
             v[i], v[j] = math.cos(t), math.sin(t)
             dirs.append(v)
     return np.array(dirs)
-
-
-def _unit(v):
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
 def rotations_from_vectors(w):

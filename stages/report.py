@@ -116,11 +116,6 @@ def projected_outline(x, camera, world_from_camera, resolution=128):
     return _project(x, camera, world_from_camera, resolution)[0]
 
 
-def projected_mask(x, camera, world_from_camera, resolution=128):
-    """(H, W) bool: pixel centres that see the superquadric."""
-    return _project(x, camera, world_from_camera, resolution)[1]
-
-
 def boundary_distances(outline_polygons, silhouette):
     """Distance in pixels from each outline point to the silhouette's boundary (M,).
 
