@@ -6,6 +6,8 @@ import math
 
 import click
 
+from stages.formats.recorded import RECORDED_KINDS
+
 from .options import is_quiet, output_option, overwrite_option, shapesil_command, support_plane_option, warn
 
 
@@ -104,7 +106,7 @@ def _robot_address(value):
 @click.option("--angle-tol", type=click.FloatRange(min=0, min_open=True), default=0.5, show_default=True,
               help="Arrival tolerance, deg.")
 # recorded
-@click.option("--kind", type=click.Choice(["auto", "middlebury", "colmap", "projections", "poses"]), default="auto",
+@click.option("--kind", type=click.Choice(["auto", *RECORDED_KINDS]), default="auto",
               show_default=True, help="--from-dir: how the folder's cameras are given.")
 @click.option("--select", type=click.Path(dir_okay=False), help="--from-dir: file listing the image names to use.")
 @click.option("--units", help="--from-dir: length unit of the camera matrices (default m).")
@@ -149,7 +151,8 @@ def capture(robot, robot_driver, driver_options, from_dir, output, intrinsics, h
         if not is_quiet():
             click.echo(msg, err=True)
 
-    from stages.robot.capture import PlanOptions, RecordedCapture, RobotCapture, run_capture
+    from stages.formats.recorded import RecordedCapture
+    from stages.robot.capture import PlanOptions, RobotCapture, run_capture
 
     if n_views_deprecated is not None:  # --views is a views.json path everywhere else
         warn("capture --views N is deprecated; use --view-count N")

@@ -13,15 +13,17 @@ from click.testing import CliRunner
 from shapesil_cli.main import cli
 from stages.errors import ShapesilError
 from stages.formats.recorded import (
+    RECORDED_KINDS,
+    RecordedCapture,
     colmap_camera,
     decompose_projection,
     read_colmap_images,
     read_middlebury,
+    register_kind,
     views_from_dir,
 )
 from stages.formats.viewset import read_views
 from stages.geometry.poses import apply, format_e6pos, invert, make_transform, matrix_to_e6pos, rot_x, rot_y, rot_z
-from stages.robot.capture import RecordedCapture
 
 DINO_BOX = np.array([[-0.061897, -0.018874, -0.057845], [0.010897, 0.068227, 0.015495]])
 TEMPLE_BOX = np.array([[-0.073568, 0.021728, -0.012445], [0.028855, 0.181892, 0.062736]])
@@ -217,8 +219,93 @@ def test_colmap_errors(tmp_path):
     binary = tmp_path / "bin" / "sparse" / "0"
     binary.mkdir(parents=True)
     (binary / "cameras.bin").write_bytes(b"\0")
-    with pytest.raises(ShapesilError, match="binary COLMAP model; convert it"):
+    with pytest.raises(ShapesilError, match="no COLMAP model"):          # images.bin missing
         views_from_dir(RecordedCapture(tmp_path / "bin", kind="colmap"))
+    (binary / "images.bin").write_bytes(b"\0")
+    with pytest.raises(ShapesilError, match=r"cameras.bin: ends early .*not a COLMAP binary model"):
+        views_from_dir(RecordedCapture(tmp_path / "bin", kind="colmap"))
+
+
+# COLMAP's binary model, written here from its documented layout (COLMAP's scripts/python/read_write_model.py
+# and src/colmap/scene/reconstruction_io.cc), with nothing of the reader: little-endian; cameras.bin: uint64
+# count, per camera int32 id, int32 model id, uint64 width, uint64 height, float64 params; images.bin: uint64
+# count, per image int32 id, 7 float64 (qw qx qy qz tx ty tz), int32 camera id, NUL-terminated name, uint64
+# number of 2D points, each float64 x, float64 y, int64 point3D id.
+COLMAP_IDS = {"SIMPLE_PINHOLE": 0, "PINHOLE": 1, "SIMPLE_RADIAL": 2, "RADIAL": 3, "OPENCV": 4, "OPENCV_FISHEYE": 5}
+
+
+def write_colmap_binary(folder, text_folder):
+    """cameras.bin / images.bin with the content of a text model written by ``write_colmap``."""
+    import struct
+
+    folder.mkdir(parents=True, exist_ok=True)
+    cams = [ln.split() for ln in (text_folder / "cameras.txt").read_text().splitlines() if ln and ln[0] != "#"]
+    out = struct.pack("<Q", len(cams))
+    for c in cams:
+        out += struct.pack("<iiQQ", int(c[0]), COLMAP_IDS[c[1]], int(c[2]), int(c[3]))
+        out += struct.pack(f"<{len(c) - 4}d", *map(float, c[4:]))
+    (folder / "cameras.bin").write_bytes(out)
+    lines = [ln for ln in (text_folder / "images.txt").read_text().split("\n") if not ln.startswith("#")]
+    images = [(lines[i].split(), lines[i + 1].split()) for i in range(0, len(lines) - 1, 2)]
+    out = struct.pack("<Q", len(images))
+    for head, pts in images:
+        out += struct.pack("<i7di", int(head[0]), *map(float, head[1:8]), int(head[8]))
+        out += " ".join(head[9:]).encode() + b"\0"
+        out += struct.pack("<Q", len(pts) // 3)
+        for k in range(0, len(pts), 3):
+            out += struct.pack("<ddq", float(pts[k]), float(pts[k + 1]), int(pts[k + 2]))
+    (folder / "images.bin").write_bytes(out)
+
+
+def test_colmap_binary_model_reads_as_the_text_one(tmp_path):
+    cams = random_cameras(3, seed=5)
+    write_colmap(tmp_path / "text" / "sparse" / "0", cams, ["PINHOLE", "SIMPLE_RADIAL", "OPENCV"])
+    write_colmap_binary(tmp_path / "bin" / "sparse" / "0", tmp_path / "text" / "sparse" / "0")
+    for d in ("text", "bin"):
+        write_images(tmp_path / d / "images", ["img1.png", "img2.png", "img3.png"])
+    text, tinfo = views_from_dir(RecordedCapture(tmp_path / "text"))
+    binary, binfo = views_from_dir(RecordedCapture(tmp_path / "bin"))
+    assert binfo["kind"] == "colmap" and binfo["colmap_files"] == "bin" and tinfo["colmap_files"] == "txt"
+    assert [v.name for v in binary.views] == [v.name for v in text.views] == ["img1", "img2", "img3"]
+    for b, t, (K, cfw) in zip(binary.views, text.views, cams):
+        assert np.array_equal(b.camera.K, t.camera.K) and np.array_equal(b.camera.dist, t.camera.dist)
+        assert np.allclose(b.camera_from_world, cfw, atol=1e-9)
+        assert np.array_equal(b.world_from_camera, t.world_from_camera)
+    model = tmp_path / "bin" / "sparse" / "0"
+    data = (model / "images.bin").read_bytes()
+    (model / "images.bin").write_bytes(data[:-5])                        # cut short
+    with pytest.raises(ShapesilError, match=r"images.bin: ends early"):
+        views_from_dir(RecordedCapture(tmp_path / "bin"))
+    (model / "images.bin").write_bytes(data + b"\0\0")                  # trailing bytes
+    with pytest.raises(ShapesilError, match=r"images.bin: 2 bytes after the last entry"):
+        views_from_dir(RecordedCapture(tmp_path / "bin"))
+
+
+def test_recorded_kinds_are_a_registry(tmp_path):
+    """The kinds ``--kind`` offers and auto-detection tries are the registry's; a new kind plugs in."""
+    assert list(RECORDED_KINDS) == ["poses", "middlebury", "colmap", "projections"]
+    res = CliRunner().invoke(cli, ["capture", "--help"])
+    assert "auto|poses|middlebury|colmap|projections" in res.output
+    with pytest.raises(ShapesilError, match=r"none of images with robot flange poses .*a Middlebury \*_par.txt"):
+        views_from_dir(RecordedCapture(tmp_path))
+    cams = random_cameras(2, seed=6)
+
+    def load(folder, rec):
+        from stages.formats.viewset import View
+        from stages.geometry.camera_model import Camera
+
+        views = [View(f"v{i}", Camera.checked(320, 240, K, None, "test"), invert(cfw)) for i, (K, cfw) in enumerate(cams)]
+        return views, {"note": "test kind"}, "mm"
+
+    register_kind("test-kind", "a test.kind file", lambda folder, rec: (folder / "test.kind").is_file(), load)
+    try:
+        (tmp_path / "test.kind").write_text("")
+        vs, info = views_from_dir(RecordedCapture(tmp_path))
+        assert info["kind"] == "test-kind" and info["note"] == "test kind" and vs.units == "mm" and len(vs) == 2
+        with pytest.raises(ValueError, match="registered already"):
+            register_kind("colmap", "again", None, None)
+    finally:
+        RECORDED_KINDS.pop("test-kind")
 
 
 # --- robot poses + calibration --------------------------------------------------------------------

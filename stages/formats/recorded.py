@@ -1,6 +1,7 @@
 """``capture --from-dir``: views.json from recorded images and poses or camera matrices.
 
-Four kinds of folder, found by their files (``kind="auto"``) or named:
+Four kinds of folder (``RECORDED_KINDS``, a registry: ``register_kind`` adds one),
+found by their files (``kind="auto"``) or named:
 
 - ``poses``: images plus robot flange poses (``--poses``: 4x4 per line, E6POS per
   line, or a views.json; read by ``stages.formats.robot_poses``) with ``camera.json`` and
@@ -13,8 +14,9 @@ Four kinds of folder, found by their files (``kind="auto"``) or named:
   pose (RQ): a sidecar ``IMAGE.P`` / ``STEM.P`` / ``STEM.txt`` next to the image, or
   the PMVS layout ``txt/STEM.txt`` + ``visualize/STEM.jpg`` (an optional
   ``CONTOUR`` line first).
-- ``colmap``: a COLMAP text model (``cameras.txt`` + ``images.txt``, in the folder or
-  ``sparse/0``), images in ``--images`` or ``images/``. COLMAP puts pixel (0, 0)'s
+- ``colmap``: a COLMAP model, text (``cameras.txt`` + ``images.txt``) or binary
+  (``cameras.bin`` + ``images.bin``), in the folder or ``sparse/0``, images in
+  ``--images`` or ``images/``. COLMAP puts pixel (0, 0)'s
   corner at the origin; we put its centre there, so ``c -= 0.5``.
 
 ``select`` names a file listing the images to use (one name per line, e.g.
@@ -27,6 +29,7 @@ from __future__ import annotations
 import logging
 import math
 import re
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -311,36 +314,139 @@ def read_colmap_images(path):
     return out
 
 
+# COLMAP's binary model (``colmap/src/colmap/scene/reconstruction_io.cc``, little-endian): cameras.bin
+# is uint64 count, then per camera int32 id, int32 model id, uint64 width, uint64 height and the
+# model's float64 parameters; images.bin is uint64 count, then per image int32 id, float64 qw qx qy
+# qz tx ty tz, int32 camera id, the name ending in a NUL byte, uint64 point count and per point
+# float64 x, float64 y, int64 point3D id.
+COLMAP_MODEL_IDS = {0: "SIMPLE_PINHOLE", 1: "PINHOLE", 2: "SIMPLE_RADIAL", 3: "RADIAL", 4: "OPENCV",
+                    5: "OPENCV_FISHEYE", 6: "FULL_OPENCV", 7: "FOV", 8: "SIMPLE_RADIAL_FISHEYE", 9: "RADIAL_FISHEYE",
+                    10: "THIN_PRISM_FISHEYE"}
+COLMAP_PARAM_COUNTS = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5, "OPENCV": 8,
+                       "OPENCV_FISHEYE": 8, "FULL_OPENCV": 12, "FOV": 5, "SIMPLE_RADIAL_FISHEYE": 4,
+                       "RADIAL_FISHEYE": 5, "THIN_PRISM_FISHEYE": 12}
+
+
+class _Binary:
+    """Reads little-endian fields from a file's bytes, naming the file when it ends early."""
+
+    def __init__(self, path):
+        self.path, self.at = Path(path), 0
+        try:
+            self.data = self.path.read_bytes()
+        except FileNotFoundError:
+            raise ShapesilError(f"{path}: no such file") from None
+        except OSError as exc:
+            raise ShapesilError(f"{path}: cannot read the COLMAP model ({exc})") from None
+
+    def take(self, fmt):
+        import struct
+
+        size = struct.calcsize("<" + fmt)
+        if self.at + size > len(self.data):
+            raise ShapesilError(f"{self.path}: ends early (byte {self.at} of {len(self.data)}): not a COLMAP binary model")
+        out = struct.unpack_from("<" + fmt, self.data, self.at)
+        self.at += size
+        return out
+
+    def name(self):
+        end = self.data.find(b"\0", self.at)
+        if end < 0:
+            raise ShapesilError(f"{self.path}: an image name without its NUL byte: not a COLMAP binary model")
+        out = self.data[self.at:end].decode("utf-8", "replace")
+        self.at = end + 1
+        return out
+
+    def done(self):
+        if self.at != len(self.data):
+            raise ShapesilError(f"{self.path}: {len(self.data) - self.at} bytes after the last entry: not a COLMAP "
+                                "binary model")
+
+
+def read_colmap_cameras_bin(path):
+    """{camera id: Camera} from a COLMAP ``cameras.bin`` (as ``read_colmap_cameras`` reads cameras.txt)."""
+    f = _Binary(path)
+    (count,) = f.take("Q")
+    cams = {}
+    for i in range(count):
+        cam_id, model_id, width, height = f.take("iiQQ")
+        what = f"{path}: camera {cam_id}"
+        if model_id not in COLMAP_MODEL_IDS:
+            raise ShapesilError(f"{what}: unknown camera model id {model_id}")
+        model = COLMAP_MODEL_IDS[model_id]
+        params = f.take("d" * COLMAP_PARAM_COUNTS[model])
+        cams[cam_id] = colmap_camera(model, width, height, params, what)
+    f.done()
+    if not cams:
+        raise ShapesilError(f"{path}: no cameras")
+    return cams
+
+
+def read_colmap_images_bin(path):
+    """[(name, camera_id, world_from_camera)] from a COLMAP ``images.bin``, in its order."""
+    f = _Binary(path)
+    (count,) = f.take("Q")
+    out = []
+    for _ in range(count):
+        image_id, qw, qx, qy, qz, tx, ty, tz, cam_id = f.take("idddddddi")
+        name = f.name()
+        (points,) = f.take("Q")
+        if points:
+            f.take("ddq" * points)
+        try:
+            R = _quat_to_R(qw, qx, qy, qz)
+        except ShapesilError as exc:
+            raise ShapesilError(f"{path}: image {image_id}: {exc}") from None
+        out.append((name, cam_id, _pose_from_Rt(R, [tx, ty, tz], f"{path}: image {image_id}")))
+    f.done()
+    if not out:
+        raise ShapesilError(f"{path}: no images")
+    return out
+
+
+COLMAP_MODEL_FILES = {"txt": ("cameras.txt", "images.txt", read_colmap_cameras, read_colmap_images),
+                      "bin": ("cameras.bin", "images.bin", read_colmap_cameras_bin, read_colmap_images_bin)}
+
+
 def find_colmap_model(folder):
+    """(model folder, "txt" or "bin") of the COLMAP model in ``folder`` or its sparse/0, or None.
+    A folder with both reads the text files (what ``colmap model_converter`` writes for people)."""
     for cand in (folder, folder / "sparse" / "0", folder / "sparse", folder / "colmap" / "sparse" / "0"):
-        if (cand / "cameras.txt").is_file() and (cand / "images.txt").is_file():
-            return cand
+        for form, (cameras, images, _, _) in COLMAP_MODEL_FILES.items():
+            if (cand / cameras).is_file() and (cand / images).is_file():
+                return cand, form
     return None
 
 
+def read_colmap_model(model, form):
+    """({camera id: Camera}, [(name, camera id, world_from_camera)]) of a model folder's text or binary files."""
+    cameras, images, read_cameras, read_images = COLMAP_MODEL_FILES[form]
+    return read_cameras(model / cameras), read_images(model / images)
+
+
 def _colmap_views(folder, images_dir, select):
-    model = find_colmap_model(folder)
-    if model is None:
-        if any((c / "cameras.bin").is_file() for c in (folder, folder / "sparse" / "0", folder / "sparse")):
-            raise ShapesilError(f"{folder}: has a binary COLMAP model; convert it with `colmap model_converter "
-                                "--output_type TXT` first")
-        raise ShapesilError(f"{folder}: no COLMAP text model (cameras.txt + images.txt) here or in sparse/0")
-    cams = read_colmap_cameras(model / "cameras.txt")
-    rows = _apply_selection(read_colmap_images(model / "images.txt"), select)
+    found = find_colmap_model(folder)
+    if found is None:
+        raise ShapesilError(f"{folder}: no COLMAP model (cameras.txt + images.txt, or cameras.bin + images.bin) "
+                            "here or in sparse/0")
+    model, form = found
+    cams, images = read_colmap_model(model, form)
+    cameras_file, images_file = COLMAP_MODEL_FILES[form][:2]
+    rows = _apply_selection(images, select)
     img_root = Path(images_dir) if images_dir else next(
         (c for c in (folder / "images", folder) if c.is_dir() and any(
             (c / r[0]).is_file() for r in rows)), folder / "images")
     views = []
     for (name, cam_id, wfc), vname in zip(rows, _unique_names([r[0] for r in rows])):
         if cam_id not in cams:
-            raise ShapesilError(f"{model / 'images.txt'}: image {name!r} uses camera {cam_id}, not in cameras.txt")
+            raise ShapesilError(f"{model / images_file}: image {name!r} uses camera {cam_id}, not in {cameras_file}")
         cam = cams[cam_id]
         img = img_root / name
         w, h = _image_size(img)
         if (w, h) != (cam.width, cam.height):
             raise ShapesilError(f"{img}: image is {w}x{h} but COLMAP camera {cam_id} is {cam.width}x{cam.height}")
         views.append(View(vname, cam, wfc, img))
-    return views, {"colmap_model": str(model), "images": str(img_root)}
+    return views, {"colmap_model": str(model), "colmap_files": form, "images": str(img_root)}
 
 
 # --- robot poses + calibration -------------------------------------------------------------
@@ -379,48 +485,88 @@ def _poses_views(rec):
     return views, {"poses_file": str(rec.poses_file), "camera": str(rec.intrinsics), "handeye": str(rec.handeye)}, calib.units
 
 
-# --- entry ---------------------------------------------------------------------------------
+# --- the kinds, and the entry ----------------------------------------------------------------
+
+@dataclass
+class RecordedCapture:
+    """What ``capture --from-dir`` reads: a folder of recorded images, how their cameras are given
+    (``kind``: "auto" or one of ``RECORDED_KINDS``) and the files each kind needs (see the module
+    docstring)."""
+
+    folder: Path
+    kind: str = "auto"
+    select: Path | None = None
+    units: str | None = None
+    poses_file: Path | None = None
+    pose_units: str | None = None
+    intrinsics: Path | None = None
+    handeye: Path | None = None
+    images: Path | None = None
+
+
+@dataclass(frozen=True)
+class RecordedKind:
+    """One kind of recorded folder: how to tell it (``detect(folder, rec) -> bool``), what it is
+    (``describe``, for messages) and how to read it (``load(folder, rec) -> (views, info, units or None)``)."""
+
+    name: str
+    describe: str
+    detect: object
+    load: object
+
+
+RECORDED_KINDS = {}   # name -> RecordedKind, in the order auto-detection tries them (as trimesh's loaders)
+
+
+def register_kind(name, describe, detect, load):
+    """Add a kind of recorded folder (see ``RecordedKind``)."""
+    if name in RECORDED_KINDS or name == "auto":
+        raise ValueError(f"recorded kind {name!r} is registered already")
+    RECORDED_KINDS[name] = RecordedKind(name, describe, detect, load)
+
+
+def _load_middlebury(folder, rec):
+    pars = sorted(folder.glob("*_par.txt"))
+    if len(pars) != 1:
+        raise ShapesilError(f"{folder}: expected one *_par.txt, found {len(pars)}")
+    return (*_middlebury_views(folder, pars[0], rec.select), None)
+
+
+register_kind("poses", "images with robot flange poses (--poses, --intrinsics, --handeye)",
+              lambda folder, rec: rec.poses_file is not None, lambda folder, rec: _poses_views(rec))
+register_kind("middlebury", "a Middlebury *_par.txt", lambda folder, rec: bool(list(folder.glob("*_par.txt"))),
+              _load_middlebury)
+register_kind("colmap", "a COLMAP model (cameras.txt/images.txt or cameras.bin/images.bin)",
+              lambda folder, rec: find_colmap_model(folder) is not None,
+              lambda folder, rec: (*_colmap_views(folder, rec.images, rec.select), None))
+register_kind("projections", "a 3x4 projection matrix beside each image",
+              lambda folder, rec: bool(_projection_pairs(folder)),
+              lambda folder, rec: (*_projection_views(folder, rec.select), None))
+
 
 def detect_kind(folder, rec):
-    found = []
-    if rec.poses_file is not None:
-        found.append("poses")
-    if list(folder.glob("*_par.txt")):
-        found.append("middlebury")
-    if find_colmap_model(folder) is not None:
-        found.append("colmap")
-    if _projection_pairs(folder):
-        found.append("projections")
+    found = [k.name for k in RECORDED_KINDS.values() if k.detect(folder, rec)]
     if not found:
-        raise ShapesilError(f"{folder}: cannot tell how its cameras are given: no *_par.txt (Middlebury), no COLMAP "
-                            "cameras.txt/images.txt, no projection matrix beside the images, and no --poses")
+        raise ShapesilError(f"{folder}: cannot tell how its cameras are given: none of "
+                            + "; ".join(k.describe for k in RECORDED_KINDS.values()))
     if len(found) > 1 and found[0] != "poses":
         raise ShapesilError(f"{folder}: holds cameras of several kinds ({', '.join(found)}); choose one with --kind")
     return found[0]
 
 
 def views_from_dir(rec):
-    """(ViewSet, info) for a RecordedCapture (see :mod:`stages.robot.capture`)."""
+    """(ViewSet, info) for a RecordedCapture."""
     folder = Path(rec.folder)
     if not folder.is_dir():
         raise ShapesilError(f"{folder}: no such folder")
     kind = detect_kind(folder, rec) if rec.kind == "auto" else rec.kind
-    units = rec.units or "m"
-    if kind == "poses":
-        views, info, units = _poses_views(rec)
-        if rec.units and rec.units != units:
-            raise ShapesilError(f"--units {rec.units}: the poses are expressed in {rec.handeye}'s unit, {units}")
-    elif kind == "middlebury":
-        pars = sorted(folder.glob("*_par.txt"))
-        if len(pars) != 1:
-            raise ShapesilError(f"{folder}: expected one *_par.txt, found {len(pars)}")
-        views, info = _middlebury_views(folder, pars[0], rec.select)
-    elif kind == "colmap":
-        views, info = _colmap_views(folder, rec.images, rec.select)
-    elif kind == "projections":
-        views, info = _projection_views(folder, rec.select)
-    else:
-        raise ShapesilError(f"--kind {kind!r}: unknown (auto, middlebury, colmap, projections, poses)")
+    if kind not in RECORDED_KINDS:
+        raise ShapesilError(f"--kind {kind!r}: unknown (auto, {', '.join(RECORDED_KINDS)})")
+    views, info, units = RECORDED_KINDS[kind].load(folder, rec)
+    if units is None:
+        units = rec.units or "m"
+    elif rec.units and rec.units != units:
+        raise ShapesilError(f"--units {rec.units}: the poses are expressed in {rec.handeye}'s unit, {units}")
     if len(views) < 2:
         raise ShapesilError(f"{folder}: only {len(views)} usable view(s); carving needs at least 2")
     info = {"kind": kind, "folder": str(folder), "select": None if rec.select is None else str(rec.select), **info}

@@ -48,6 +48,7 @@ from stages.formats.fileformats import (
     write_bytes,
     write_json,
 )
+from stages.formats.recorded import RecordedCapture, views_from_dir  # noqa: F401  (RecordedCapture: its old home)
 from stages.formats.viewset import View, ViewSet, views_to_dict
 from stages.geometry.camera_model import Camera
 from stages.geometry.poses import check_rigid, format_e6pos, matrix_to_e6pos, mm_per_unit
@@ -652,25 +653,8 @@ def _save_quietly(recorder):
 
 # --- recorded datasets -------------------------------------------------------------------
 
-@dataclass
-class RecordedCapture:
-    """``capture --from-dir``: see :func:`stages.formats.recorded.views_from_dir`."""
-
-    folder: Path
-    kind: str = "auto"
-    select: Path | None = None
-    units: str | None = None
-    poses_file: Path | None = None
-    pose_units: str | None = None
-    intrinsics: Path | None = None
-    handeye: Path | None = None
-    images: Path | None = None
-
-
 def run_recorded_capture(rec, out_dir, overwrite=False, report=None):
     """Build CAPTURE_DIR/views.json from recorded images and poses; returns its path."""
-    from stages.formats.recorded import views_from_dir
-
     report = report or (lambda msg: None)
     out_dir = Path(out_dir)
     check_output(out_dir, overwrite, folder=True, input_folders=[rec.folder],
