@@ -26,8 +26,10 @@ bars). Checks: confidence >= 0.7 on every scene with IoU >= 0.95, <= 0.3 on the
 L-shapes and two parts, Spearman rank correlation with the IoU >= 0.6; on the
 thin objects, whose IoU the cameras' unseen position error decides, the mean
 confidence within two standard errors (at least 0.1) of the share that reaches IoU 0.9, and no confidence of
-0.8 or more below it. ``--fit`` refits the logistic model on the
-chosen seeds (do it on the tuning seeds) and prints its coefficients.
+0.8 or more below it. ``--fit`` refits the logistic model (``confidence_fit.py``) on the
+fit seeds (0-11, or the seeds given) and prints its coefficients beside the shipped
+ones; ``--fit-from`` refits on the rows recorded in ``bench/confidence_fit_rows.json``
+(what the shipped constants were fitted on). Seeds: ``bench/seeds.md``.
 
 ``--suite tabletop``: two views of a 16x6x21 cm box standing on a table, 0.55 m
 away, optical axes 23 deg apart, realistic renders, pose errors, with the
@@ -51,7 +53,8 @@ from stages.reconstruct import ReconstructOptions, reconstruct_viewset  # noqa: 
 from stages.segment import SegmentOptions, cameras_of, segment_images  # noqa: E402
 from stages.sim import realistic_suite as rs  # noqa: E402
 
-from seed_lists import parse_seeds  # noqa: E402  (bench/, beside this script)
+from confidence_fit import FIT_ROWS, RIDGE, fit_model, load_rows, read_rows, write_rows  # noqa: E402  (bench/, beside this script)
+from seed_lists import parse_seeds  # noqa: E402
 
 POSE_ERROR_TEXT = {"prior": "0.2 deg / 0.2 %", "half": "0.1 deg / 0.1 % (half the prior)",
                    "twice": "0.4 deg / 0.4 % (twice the prior)",
@@ -59,7 +62,8 @@ POSE_ERROR_TEXT = {"prior": "0.2 deg / 0.2 %", "half": "0.1 deg / 0.1 % (half th
 TARGETS = {"iou_mean": 0.965, "iou_min": 0.94, "shape_mean": 0.985, "shape_min": 0.97, "centre_max": 0.03}
 SEEDS = {
     "accuracy": {"tuning": rs.TUNING_SEEDS, "held-out": rs.HELD_OUT_SEEDS},
-    "confidence": {"tuning": rs.CONFIDENCE_TUNING_SEEDS, "held-out": rs.CONFIDENCE_HELD_OUT_SEEDS},
+    "confidence": {"tuning": rs.CONFIDENCE_TUNING_SEEDS, "held-out": rs.CONFIDENCE_HELD_OUT_SEEDS,
+                   "fit": rs.CONFIDENCE_FIT_SEEDS},
     "tabletop": {"tuning": rs.TABLETOP_TUNING_SEEDS, "held-out": rs.TABLETOP_HELD_OUT_SEEDS},
 }
 
@@ -154,13 +158,18 @@ def run_confidence(seeds, args):
     print(f"confidence suite, {args.seeds} seeds ({len(seeds)} per group), default options")
     print(f"{'group':<22}{'seed':>5} {'kind':<13}{'IoU':>7}{'conf':>7}")
     groups = rs.CONFIDENCE_GROUPS + rs.CONFIDENCE_APART
-    work = [(g, s) for g in groups for s in seeds]
-    rows = list(_each(confidence_seed, work, args.jobs, _print_confidence))
-    if args.dump:
-        import json
+    if args.rows_from:   # the recorded reconstructions, their confidence recomputed with today's constants
+        from stages.confidence import confidence_from
 
-        with open(args.dump, "w") as f:
-            json.dump(rows, f)
+        rows = [dict(r, confidence=confidence_from(r["features"])) for r in load_rows(args.rows_from)
+                if r["seed"] in seeds]
+        for r in rows:
+            _print_confidence(r)
+    else:
+        work = [(g, s) for g in groups for s in seeds]
+        rows = list(_each(confidence_seed, work, args.jobs, _print_confidence))
+    if args.dump:
+        write_rows(args.dump, rows, seeds)
     main = [r for r in rows if r["group"] not in rs.CONFIDENCE_APART]
     iou = np.array([r["iou"] for r in main])
     conf = np.array([r["confidence"] for r in main])
@@ -201,29 +210,19 @@ def run_confidence(seeds, args):
             print(f"  confidence in [{lo:.2f}, {min(hi, 1):.2f}): {sel.sum():3d} scenes, share with IoU >= 0.9: "
                   f"{np.mean(iou[sel] >= 0.9):.2f}")
     if args.fit:
-        fit_model(main)
+        print_fit(main, f"seeds {args.seeds}")
 
 
-def fit_model(rows, ridge=0.5):
-    """Refit the logistic model of P(IoU >= 0.9) on ``rows`` and print its coefficients."""
-    from scipy.optimize import minimize
+def print_fit(rows, what):
+    """Fit the model on ``rows`` and print its coefficients beside the shipped ones."""
+    from stages import confidence as cf
 
-    f = [r["features"] for r in rows]
-    X = np.array([[np.log(1 - q["worst_recall"] + 1e-3), np.log(1 - q["second_worst_view_iou"] + 1e-3),
-                   np.log(q["camera_correction_ratio"] + 0.1), float(q["views"] == 2)] for q in f])
-    t = np.array([r["iou"] >= 0.9 for r in rows], float)
-    mu, sd = X.mean(0), X.std(0) + 1e-9
-    Z = (X - mu) / sd
-
-    def nll(b):
-        p = np.clip(1 / (1 + np.exp(-(b[0] + Z @ b[1:]))), 1e-9, 1 - 1e-9)
-        return -np.sum(t * np.log(p) + (1 - t) * np.log(1 - p)) + ridge * np.sum(b[1:] ** 2)
-
-    b = minimize(nll, np.zeros(5)).x
-    raw = b[1:] / sd
-    b0 = b[0] - np.sum(b[1:] * mu / sd)
-    print("\nfitted (stages/confidence.py): B0, B_RECALL, B_SECOND, B_CAMERAS, B_TWO = "
-          + ", ".join(f"{v:.4f}" for v in [b0, *raw]))
+    fitted = fit_model(rows)
+    shipped = (cf.B0, cf.B_RECALL, cf.B_SECOND, cf.B_CAMERAS, cf.B_TWO)
+    print(f"\nfitted on {what} ({len(rows)} rows), ridge {RIDGE}: B0, B_RECALL, B_SECOND, B_CAMERAS, B_TWO = "
+          + ", ".join(f"{v:.4f}" for v in fitted))
+    print("shipped (stages/confidence.py):                " + ", ".join(f"{v:.4f}" for v in shipped)
+          + ("  -> the same" if fitted == shipped else "  -> DIFFERENT"))
 
 
 def _print_confidence(r):
@@ -286,8 +285,8 @@ def _each(fn, work, jobs, show):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--suite", choices=("accuracy", "confidence", "tabletop"), default="accuracy")
-    ap.add_argument("--seeds", default="held-out",
-                    help="held-out, tuning, or fresh seeds such as 700-723 or 700,705 (scenes nobody has looked at)")
+    ap.add_argument("--seeds", default=None,
+                    help="held-out (the default), tuning, fit (confidence: the fit's seeds, the default with --fit), or fresh seeds such as 700-723 or 700,705 (scenes nobody has looked at)")
     ap.add_argument("--limit", type=int, default=None, help="only the first N seeds of the set")
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--no-exact", action="store_true", help="accuracy: skip the exact-pose comparison run")
@@ -296,9 +295,20 @@ def main():
     ap.add_argument("--pose-error", choices=tuple(rs.POSE_ERRORS), default="prior",
                     help="accuracy: how far the cameras are off: as the refinement's prior assumes (0.2 deg / 0.2 %%), "
                     "half or twice that, or heavy-tailed (Student-t, 3 degrees of freedom, median the prior)")
-    ap.add_argument("--fit", action="store_true", help="confidence: refit the model on these seeds")
-    ap.add_argument("--dump", metavar="FILE", help="write every row (with the confidence's features) as JSON")
+    ap.add_argument("--fit", action="store_true", help="confidence: refit the model on these seeds (default: the "
+                    "fit seeds, realistic_suite.CONFIDENCE_FIT_SEEDS, which reproduce the shipped constants)")
+    ap.add_argument("--fit-from", metavar="FILE", nargs="?", const=str(FIT_ROWS),
+                    help="confidence: refit on the rows of a --dump file (default: bench/confidence_fit_rows.json, "
+                    "the rows the shipped constants were fitted on) without reconstructing anything")
+    ap.add_argument("--rows-from", metavar="FILE", help="confidence: take the reconstructions' features and IoUs "
+                    "from a --dump file instead of reconstructing (the confidences recomputed with the shipped constants)")
+    ap.add_argument("--dump", metavar="FILE", help="confidence: write every row (with the confidence's features) as JSON")
     args = ap.parse_args()
+    if args.fit_from:
+        print_fit(read_rows(args.fit_from), args.fit_from)
+        return
+    if args.seeds is None:   # the fit reproduces the shipped constants on its own seeds; figures are held-out
+        args.seeds = "fit" if args.fit and args.suite == "confidence" else "held-out"
     if args.seeds in SEEDS[args.suite]:
         seeds = list(SEEDS[args.suite][args.seeds])
     else:

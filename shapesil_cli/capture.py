@@ -1,4 +1,4 @@
-"""shapesil capture (--robot [opc://|kvp://]HOST[:PORT] | --robot-driver SPEC | --from-dir DIR) -o CAPTURE_DIR"""
+"""shapesil capture (--robot [opc://|kvp://]HOST[:PORT] | --robot-driver SPEC | --from-dir DIR) -o FOLDER"""
 
 from __future__ import annotations
 
@@ -111,7 +111,7 @@ def _robot_address(value):
 @click.option("--select", type=click.Path(dir_okay=False), help="--from-dir: file listing the image names to use.")
 @click.option("--units", help="--from-dir: length unit of the camera matrices (default m).")
 @click.option("--images", "images_dir", type=click.Path(file_okay=False), help="--from-dir: folder of the images (COLMAP).")
-@click.option("--resume", is_flag=True, help="Continue an interrupted robot capture in CAPTURE_DIR.")
+@click.option("--resume", is_flag=True, help="Continue an interrupted robot capture in the --output folder.")
 @support_plane_option("The plane the object stands on, world frame: n.x + d = 0 with the object on the +n side "
                       "(recorded in views.json; `calibrate handeye --board-plane` prints the calibration board's).")
 @overwrite_option

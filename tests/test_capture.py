@@ -569,6 +569,7 @@ def test_missing_calibration_is_a_clear_error(rig, tmp_path):
 def test_help_has_an_example():
     res = CliRunner().invoke(cli, ["capture", "--help"])
     assert res.exit_code == 0 and "Examples:" in res.output and "--resume" in res.output
+    assert "CAPTURE_DIR" not in res.output   # no argument has that name: the folder is --output's
 
 
 def test_joint_limits_from_a_urdf(rig, tmp_path):

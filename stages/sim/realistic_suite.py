@@ -56,6 +56,7 @@ HELD_OUT_SEEDS = tuple(range(500, 524))
 # the confidence model was fitted on these; 500-511 were the first held-out set (the first model, fitted on
 # 0-11, missed the 0.7 bar there on 2 of 43 scenes): they were never fitted on, and 600-611 are held out now
 CONFIDENCE_TUNING_SEEDS = tuple(range(0, 24))
+CONFIDENCE_FIT_SEEDS = tuple(range(0, 12))   # of those, the logistic model's coefficients were fitted on these
 CONFIDENCE_HELD_OUT_SEEDS = tuple(range(600, 612))
 # 100-105, 106-117 and 118-129 were held out in turn; after each the search on few views was changed
 # (outline probes; the shallow prior's row kept out of the robust loss; "always retry" tried and
