@@ -42,7 +42,7 @@ log = logging.getLogger("shapesil")
 CONFIG_FORMAT = "shapesil.config/1"
 CONFIG_SCHEMA = Path(__file__).with_name("config.schema.json")
 # parameters that name this run's inputs and outputs, never read from a config file
-NOT_CONFIGURABLE = {"output", "overwrite", "config", "print_config", "verbose", "quiet", "help", "resume"}
+NOT_CONFIGURABLE = {"output", "overwrite", "config", "print_config", "verbose", "quiet", "help", "resume", "camera_password"}  # a secret stays out of config files
 _SEP = "__"  # click parameter name of a stage option: <section>__<field>
 
 

@@ -173,15 +173,17 @@ def test_usb_camera_on_the_robot(tmp_path):
     import cv2
 
     from stages.robot.capture import PlanOptions, RobotCapture, run_capture
+    from stages.robot.driver import MotionSettings
     from stages.robot.kuka_robot import RobotConfig
+    from stages.robot.netcam import CameraSettings
 
     r = Rig(tmp_path)
     try:
         for i in range(20):
             cv2.imwrite(str(tmp_path / f"f{i:03d}.png"), np.full((120, 160, 3), 5 * i, np.uint8))
         factory = lambda index: cv2.VideoCapture(str(tmp_path / "f%03d.png"), cv2.CAP_IMAGES)  # noqa: E731
-        rc = RobotCapture(RobotConfig(r.sim.server.host, r.sim.server.port, move_timeout_s=3), r.cam_json,
-                          r.he_json, camera_spec="usb:0", plan=PlanOptions(CENTRE, 300.0), settle_s=0,
+        rc = RobotCapture(RobotConfig(r.sim.server.host, r.sim.server.port, motion=MotionSettings(move_timeout_s=3)), r.cam_json,
+                          r.he_json, camera=CameraSettings(spec="usb:0", settle_s=0), plan=PlanOptions(CENTRE, 300.0),
                           camera_factory=factory)
         path = run_capture(r.out, robot=rc)
         doc = json.loads(path.read_text())
@@ -550,7 +552,7 @@ def test_mode_not_allowed(rig):
     (["capture", "--robot", "h", "--from-dir", ".", "-o", "x"], "give either --robot HOST"),
     (["capture", "--robot", "h", "-o", "x"], "needs one camera"),
     (["capture", "--robot", "h", "--camera", "usb:0", "--target", "1,2,3", "-o", "x"], "--target needs --distance"),
-    (["capture", "--robot", "h", "--camera", "usb:0", "--target", "1,2", "-o", "x"], "expected X,Y,Z"),
+    (["capture", "--robot", "h", "--camera", "usb:0", "--target", "1,2", "-o", "x"], "target needs 3 numbers, got 2"),
     (["capture", "--from-dir", ".", "--camera-url", "http://c", "-o", "x"], "apply to --robot captures"),
     (["capture", "--robot", "h", "--camera", "usb:0", "--views", "2", "-o", "x"], "--views"),
 ])

@@ -29,7 +29,10 @@ from stages.robot.kuka_robot import (
     parse_robot_address,
     pose_error,
 )
+from stages.robot.driver import MotionSettings
 from stages.sim.sim_hardware import SimController, SimGateway, SimKukaVarProxy
+
+MOTION_FIELDS = {"speed_percent", "move_timeout_s", "position_tol_mm", "angle_tol_deg", "poll_interval_s", "comm_timeout_s"}
 
 TARGET = {"X": 620.0, "Y": -150.0, "Z": 700.0, "A": 15.0, "B": 10.0, "C": 175.0}
 OTHER = {"X": 560.0, "Y": 120.0, "Z": 760.0, "A": -20.0, "B": 5.0, "C": 170.0}
@@ -55,7 +58,9 @@ class Sim:
         kw.setdefault("move_timeout_s", 3.0)
         kw.setdefault("comm_timeout_s", 3.0)
         kw.setdefault("poll_interval_s", 0.01)
-        return RobotConfig(host=self.server.host, port=self.server.port, protocol=self.protocol, **kw)
+        motion = {k: kw.pop(k) for k in list(kw) if k in MOTION_FIELDS}
+        return RobotConfig(host=self.server.host, port=self.server.port, protocol=self.protocol,
+                           motion=MotionSettings(**motion), **kw)
 
     def stop(self):
         self.server.stop()
@@ -282,14 +287,14 @@ def free_port():
 
 def test_unreachable_gateway():
     port = free_port()
-    robot = KukaRobot(RobotConfig(host="127.0.0.1", port=port, comm_timeout_s=2))
+    robot = KukaRobot(RobotConfig(host="127.0.0.1", port=port, motion=MotionSettings(comm_timeout_s=2)))
     with pytest.raises(RobotConnectionError, match=rf"cannot reach the OpenOPC gateway at 127\.0\.0\.1:{port} .*refused"):
         robot.connect()
 
 
 def test_unreachable_kukavarproxy():
     port = free_port()
-    robot = KukaRobot(RobotConfig(host="127.0.0.1", port=port, protocol="kvp", comm_timeout_s=2))
+    robot = KukaRobot(RobotConfig(host="127.0.0.1", port=port, protocol="kvp", motion=MotionSettings(comm_timeout_s=2)))
     with pytest.raises(RobotConnectionError, match=rf"cannot reach KukaVarProxy at 127\.0\.0\.1:{port} \(Connection "
                                                    r"refused\); is KukaVarProxy running"):
         robot.connect()
@@ -304,7 +309,7 @@ def test_a_pyro_server_that_is_not_a_gateway():
     try:
         port = int(daemon.locationStr.rsplit(":", 1)[1])
         with pytest.raises(RobotConnectionError, match="not an OpenOPC gateway"):
-            KukaRobot(RobotConfig(host="127.0.0.1", port=port, comm_timeout_s=2)).connect()
+            KukaRobot(RobotConfig(host="127.0.0.1", port=port, motion=MotionSettings(comm_timeout_s=2))).connect()
     finally:
         daemon.shutdown()
         t.join(5)
@@ -342,7 +347,7 @@ def test_renamed_items():
     gw = SimGateway(ctrl, aliases={"R1_REQ": "SHAPESIL_REQ", "R1_ACK": "SHAPESIL_ACK"}).start()
     try:
         gw.wait_ready()
-        cfg = RobotConfig(host=gw.host, port=gw.port, move_timeout_s=3, poll_interval_s=0.01)
+        cfg = RobotConfig(host=gw.host, port=gw.port, motion=MotionSettings(move_timeout_s=3, poll_interval_s=0.01))
         with pytest.raises(RobotError, match=r"no readable item\(s\) SHAPESIL_REQ, SHAPESIL_ACK"):
             KukaRobot(cfg).connect()
         cfg.items = parse_items(["request=R1_REQ", "ack = R1_ACK"])
@@ -486,7 +491,8 @@ def test_kvp_server_that_never_answers():
     listener.bind(("127.0.0.1", 0))
     listener.listen(4)
     try:
-        cfg = RobotConfig(host="127.0.0.1", port=listener.getsockname()[1], protocol="kvp", comm_timeout_s=0.3)
+        cfg = RobotConfig(host="127.0.0.1", port=listener.getsockname()[1], protocol="kvp",
+                          motion=MotionSettings(comm_timeout_s=0.3))
         with pytest.raises(RobotConnectionError, match=r"KukaVarProxy at 127\.0\.0\.1:\d+ did not answer within 0\.3 s"):
             KukaRobot(cfg).connect()
     finally:

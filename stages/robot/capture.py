@@ -52,6 +52,7 @@ from stages.formats.recorded import RecordedCapture, views_from_dir  # noqa: F40
 from stages.formats.viewset import View, ViewSet, views_to_dict
 from stages.geometry.camera_model import Camera
 from stages.geometry.poses import check_rigid, format_e6pos, matrix_to_e6pos, mm_per_unit
+from stages.robot.netcam import CameraSettings
 from stages.robot.view_planning import (
     ORTHO_ELEVATION_DEG,
     PlannedView,
@@ -63,6 +64,7 @@ from stages.robot.view_planning import (
     retry_offsets,
     target_from_overview,
 )
+from stages.stage_options import option
 
 log = logging.getLogger("shapesil")
 
@@ -73,16 +75,23 @@ log = logging.getLogger("shapesil")
 class PlanOptions:
     """How to choose the views. ``target``/``distance`` are in the calibration's unit, world frame."""
 
-    target: tuple | None = None
-    distance: float | None = None
-    n_views: int = 3
-    azimuth0_deg: float | None = None       # None: towards the robot base
-    elevation_deg: float = ORTHO_ELEVATION_DEG
-    poses_file: Path | None = None           # explicit flange poses instead of a planned ring
-    pose_units: str | None = None            # unit of a 4x4-per-line poses file (default m)
-    retry_step_deg: float = 15.0             # a refused or unreached view is retried this much rotated
-    retries: int = 4
-    table_z: float = 0.0                     # for the overview estimate of the target
+    SECTION = "views"
+    target: tuple | None = option(None, "Object centre, world frame, in the calibration's unit (default: from an "
+                                  "overview image).", count=3, metavar="X,Y,Z")
+    distance: float | None = option(None, "Camera-to-target distance, in the calibration's unit.", kind="float",
+                                    min=1e-9)
+    n_views: int = option(3, "Number of views on the ring (3: mutually orthogonal).", flag="--view-count", min=3,
+                          aliases=("--views",))
+    azimuth0_deg: float | None = option(None, "Azimuth of the first view, deg (default: towards the robot).",
+                                        flag="--azimuth", kind="float")
+    elevation_deg: float = option(ORTHO_ELEVATION_DEG, "Elevation of the ring, deg (35.26: orthogonal views from "
+                                  "above).", flag="--elevation", min=-89, max=89)
+    poses_file: Path | None = option(None, "Explicit flange poses (4x4 per line, E6POS per line, or a views.json).",
+                                     flag="--poses", kind="path")
+    pose_units: str | None = option(None, "Unit of a 4x4-per-line poses file (default m).", choices=("m", "mm"))
+    retry_step_deg: float = option(15.0, "Azimuth step of the retries, deg.", flag="--retry-step", min=1e-6)
+    retries: int = option(4, "Rotated azimuths tried for a view the robot cannot reach.", min=0)
+    table_z: float = option(0.0, "Height of the table in the world frame (overview estimate).")
     fill: float = 0.4                        # overview: the object's bounding sphere spans this much of the frame
 
     def to_dict(self):
@@ -99,15 +108,10 @@ class RobotCapture:
     robot: object                      # kuka_robot.RobotConfig, or a driver.RobotDriver instance
     intrinsics: Path | None = None     # camera.json (None on --resume: the capture's own copy)
     handeye: Path | None = None        # handeye.json (idem)
-    camera_url: str | None = None
-    camera_spec: str | None = None     # "usb:N"
-    camera_user: str | None = None
+    camera: CameraSettings = field(default_factory=CameraSettings)
     camera_password: str | None = None
-    camera_timeout_s: float = 10.0
-    camera_retries: int = 2
     plan: PlanOptions = field(default_factory=PlanOptions)
     workspace: Workspace = field(default_factory=Workspace)
-    settle_s: float = 0.5              # wait after arrival before the image (vibrations)
     camera_factory: object = None      # tests: callable(index) -> VideoCapture for usb:N
     robot_model: Path | None = None    # URDF whose joint limits the workspace check applies
     model_base: str = "base_link"
@@ -221,9 +225,10 @@ def _view_from_record(d, out_dir, calib):
 def _camera_for(rc, calib):
     from stages.robot.netcam import open_camera
 
-    timeout = (min(3.0, rc.camera_timeout_s), rc.camera_timeout_s)
-    return open_camera(rc.camera_spec, rc.camera_url, rc.camera_user, rc.camera_password,
-                       (calib.camera.width, calib.camera.height), timeout, rc.camera_retries, rc.camera_factory)
+    c = rc.camera
+    timeout = (min(3.0, c.timeout_s), c.timeout_s)
+    return open_camera(c.spec, c.url, c.user, rc.camera_password,
+                       (calib.camera.width, calib.camera.height), timeout, c.retries, rc.camera_factory)
 
 
 def _units_scale(calib):
@@ -379,8 +384,8 @@ def _capture_view(rc, calib, robot, camera, view, plan_rec, out_dir, index, tota
         tried = "; ".join(("azimuth %.0f deg: " % a["azimuth_deg"] if a["azimuth_deg"] is not None else "") + a["result"]
                           for a in attempts)
         raise RobotError(f"{view.name}: no pose could be reached ({tried})")
-    if rc.settle_s > 0:
-        time.sleep(rc.settle_s)
+    if rc.camera.settle_s > 0:
+        time.sleep(rc.camera.settle_s)
     snap = camera.snapshot()
     reached = _to_units(result.reached.base_from_flange, s)
     dist, ang = result.errors
@@ -510,7 +515,7 @@ def run_robot_capture(rc, out_dir, overwrite=False, resume=False, report=None):
                 "calibration": _copy_calibration(calib, out_dir),
                 "world_from_base": calib.world_from_base.tolist(),
                 "flange_from_camera": calib.flange_from_camera.tolist(),
-                "robot": robot.describe(), "camera": camera.describe(), "settle_s": rc.settle_s,
+                "robot": robot.describe(), "camera": camera.describe(), "settle_s": rc.camera.settle_s,
                 "workspace": rc.workspace.to_dict(), "plan_options": rc.plan.to_dict(),
             }
             recorder = _Recorder(out_dir, calib, header)

@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from stages.errors import ShapesilError
+from stages.stage_options import option
 from stages.geometry.poses import format_e6pos, matrix_to_e6pos
 
 ENTRY_POINT_GROUP = "shapesil.robot_drivers"
@@ -70,14 +71,17 @@ class ControllerError(RobotError):
 
 @dataclass
 class MotionSettings:
-    """What every driver is told: speed, how long a move may take, when a pose counts as reached."""
+    """What every driver is told: speed, how long a move may take, when a pose counts as reached
+    (the ``[robot]`` options of ``capture``)."""
 
-    speed_percent: float = 20.0
-    move_timeout_s: float = 60.0
-    position_tol_mm: float = 1.0
-    angle_tol_deg: float = 0.5
-    poll_interval_s: float = 0.05
-    comm_timeout_s: float = 10.0
+    SECTION = "robot"
+    speed_percent: float = option(20.0, "PTP speed, percent of the axes' maximum.", flag="--speed", min=1, max=100)
+    move_timeout_s: float = option(60.0, "Seconds a move may take.", flag="--move-timeout", min=0.1)
+    position_tol_mm: float = option(1.0, "Arrival tolerance, mm.", flag="--position-tol", min=0.001)
+    angle_tol_deg: float = option(0.5, "Arrival tolerance, deg.", flag="--angle-tol", min=0.001)
+    poll_interval_s: float = option(0.05, "Seconds between two looks at the arm while it moves.", flag="--poll-interval",
+                                    min=0.001, max=10)
+    comm_timeout_s: float = option(10.0, "Seconds the controller may take to answer.", flag="--comm-timeout", min=0.1)
 
 
 @dataclass

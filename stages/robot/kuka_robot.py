@@ -121,12 +121,7 @@ class RobotConfig:
     items: dict = field(default_factory=lambda: dict(DEFAULT_ITEMS))
     program: str | None = DEFAULT_PROGRAM   # None: do not check the program's name
     allowed_modes: tuple = DEFAULT_MODES
-    speed_percent: float = 20.0
-    move_timeout_s: float = 60.0
-    poll_interval_s: float = 0.05
-    position_tol_mm: float = 1.0
-    angle_tol_deg: float = 0.5
-    comm_timeout_s: float = 10.0
+    motion: MotionSettings = field(default_factory=MotionSettings)   # speed, timeouts, arrival tolerances
 
     def __post_init__(self):
         if self.protocol not in ("opc", "kvp"):
@@ -141,14 +136,13 @@ class RobotConfig:
 
     @property
     def settings(self):
-        return MotionSettings(self.speed_percent, self.move_timeout_s, self.position_tol_mm, self.angle_tol_deg,
-                              self.poll_interval_s, self.comm_timeout_s)
+        return self.motion
 
     def to_dict(self):
         d = {"driver": "kuka", "protocol": self.protocol, "address": f"{self.protocol}://{self.address}",
              "items": dict(self.items), "program": self.program, "allowed_modes": list(self.allowed_modes),
-             "speed_percent": self.speed_percent, "move_timeout_s": self.move_timeout_s,
-             "position_tol_mm": self.position_tol_mm, "angle_tol_deg": self.angle_tol_deg}
+             "speed_percent": self.motion.speed_percent, "move_timeout_s": self.motion.move_timeout_s,
+             "position_tol_mm": self.motion.position_tol_mm, "angle_tol_deg": self.motion.angle_tol_deg}
         if self.protocol == "opc":
             d.update(gateway=self.address, opc_server=self.opc_server, opc_host=self.opc_host)
         else:
@@ -238,10 +232,10 @@ class OpcTransport:
         self._Pyro4 = Pyro4
         _register_opc_exceptions(Pyro4, OpenOPC)
         old_timeout = Pyro4.config.COMMTIMEOUT
-        Pyro4.config.COMMTIMEOUT = float(self.cfg.comm_timeout_s)
+        Pyro4.config.COMMTIMEOUT = float(self.cfg.motion.comm_timeout_s)
         try:
             self.opc = OpenOPC.open_client(self.cfg.host, int(self.cfg.port))
-            self.opc._pyroTimeout = float(self.cfg.comm_timeout_s)
+            self.opc._pyroTimeout = float(self.cfg.motion.comm_timeout_s)
         except Pyro4.errors.NamingError as exc:
             raise RobotConnectionError(f"robot: {self.cfg.address} answers but is not an OpenOPC gateway ({exc})") from None
         except Pyro4.errors.CommunicationError as exc:
@@ -278,7 +272,7 @@ class OpcTransport:
         try:
             return fn()
         except Pyro4.errors.TimeoutError:
-            raise RobotConnectionError(f"robot: {self.where} did not answer within {self.cfg.comm_timeout_s:g} s while "
+            raise RobotConnectionError(f"robot: {self.where} did not answer within {self.cfg.motion.comm_timeout_s:g} s while "
                                        f"{what}") from None
         except Pyro4.errors.CommunicationError as exc:
             raise RobotConnectionError(f"robot: lost the connection to {self.where} while {what} ({_short(exc)})") from None
@@ -366,7 +360,7 @@ class KvpTransport:
             from py_openshowvar import openshowvar
         except ImportError as exc:  # pragma: no cover - dependency is declared
             raise RobotError(f"robot: cannot import py-openshowvar ({exc}); install py-openshowvar") from None
-        t = float(self.cfg.comm_timeout_s)
+        t = float(self.cfg.motion.comm_timeout_s)
         # openshowvar() connects without a timeout and ignores a failure: find out first, with one
         try:
             socket.create_connection((self.cfg.host, int(self.cfg.port)), timeout=t).close()
@@ -413,7 +407,7 @@ class KvpTransport:
                 value = call(client)
             except (socket.timeout, TimeoutError):
                 self._drop()
-                raise RobotConnectionError(f"robot: {self.where} did not answer within {self.cfg.comm_timeout_s:g} s "
+                raise RobotConnectionError(f"robot: {self.where} did not answer within {self.cfg.motion.comm_timeout_s:g} s "
                                            f"while {what}") from None
             except (OSError, struct.error) as exc:
                 rsp = getattr(client, "rsp", None)
@@ -593,7 +587,7 @@ class KukaRobot(RobotDriver):
                 said = True
             if time.monotonic() > deadline:
                 return False
-            time.sleep(self.cfg.poll_interval_s)
+            time.sleep(self.cfg.motion.poll_interval_s)
 
     def resume_note(self):
         return (f"waits until the KRL program has finished whatever it was given ({self.items['ack']} = "
@@ -618,14 +612,14 @@ class KukaRobot(RobotDriver):
         self.check_ready()
         req, ack = self.handshake()
         if req != ack:
-            if not self.wait_idle(self.cfg.move_timeout_s):
+            if not self.wait_idle(self.cfg.motion.move_timeout_s):
                 raise ControllerError(
                     f"robot: the KRL program has not finished request {req} ({self.items['request']} = {req}, "
-                    f"{self.items['ack']} = {ack}) after {self.cfg.move_timeout_s:g} s, before {label}: is the arm "
+                    f"{self.items['ack']} = {ack}) after {self.cfg.motion.move_timeout_s:g} s, before {label}: is the arm "
                     "stalled, or is another client commanding it? Restart the program (it then drops the request)")
             req, ack = self.handshake()
         n = 1 if req >= REQ_MAX or req < 0 else req + 1
-        self.write({**{r: fields[r.upper()] for r in TARGET_ROLES}, "speed": float(self.cfg.speed_percent)})
+        self.write({**{r: fields[r.upper()] for r in TARGET_ROLES}, "speed": float(self.cfg.motion.speed_percent)})
         commanded_at = time.time()
         self.pending = (n, label)
         self.write({"request": n})
@@ -647,7 +641,7 @@ class KukaRobot(RobotDriver):
         return result
 
     def _await_ack(self, n, label, T):
-        deadline = time.monotonic() + self.cfg.move_timeout_s
+        deadline = time.monotonic() + self.cfg.motion.move_timeout_s
         roles = ["ack", "request", "pro_state", "stopmess"]
         while True:
             st = self.read(roles)
@@ -671,9 +665,9 @@ class KukaRobot(RobotDriver):
                 dist, ang = pose_error(pose.base_from_flange, T)
                 state = self.read(["state"])["state"]
                 raise MoveNotReached(
-                    f"robot did not reach {label} within {self.cfg.move_timeout_s:g} s (still {dist:.1f} mm and "
+                    f"robot did not reach {label} within {self.cfg.motion.move_timeout_s:g} s (still {dist:.1f} mm and "
                     f"{ang:.1f} deg away, {self.items['state']} = {state}, request {n} not acknowledged)", busy=True)
-            time.sleep(self.cfg.poll_interval_s)
+            time.sleep(self.cfg.motion.poll_interval_s)
 
     def stop(self):
         """What the arm may still do; writes nothing (the program finishes a PTP it has taken)."""

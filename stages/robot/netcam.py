@@ -26,6 +26,7 @@ from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 import numpy as np
 
 from stages.errors import ShapesilError
+from stages.stage_options import option
 
 log = logging.getLogger("shapesil")
 
@@ -295,6 +296,24 @@ class UsbCamera:
         if not ok:  # pragma: no cover - encoding a valid frame does not fail
             raise CameraError(f"camera {self.name}: cannot encode the frame")
         return Snapshot(buf.tobytes(), ".png", "image/png", w, h, time.time(), attempts, {"device": self.name})
+
+
+@dataclass
+class CameraSettings:
+    """The camera a capture takes its images with (the ``[camera]`` options of ``capture``); the
+    password is not here: it is never written to a config file (``--camera-password`` or the
+    SHAPESIL_CAMERA_PASSWORD environment variable)."""
+
+    SECTION = "camera"
+    url: str | None = option(None, "HTTP snapshot camera, e.g. http://192.168.0.90 (Axis VAPIX path added).",
+                             flag="--camera-url", kind="str", metavar="URL")
+    spec: str | None = option(None, "A camera on this machine, through OpenCV.", flag="--camera", kind="str",
+                              metavar="usb:N")
+    user: str | None = option(None, "Camera user name (Basic or Digest, as the camera asks).", flag="--camera-user",
+                              kind="str", metavar="USER")
+    timeout_s: float = option(10.0, "Seconds to wait for an image.", flag="--camera-timeout", min=0.1)
+    retries: int = option(2, "Extra attempts after a 5xx, timeout or truncated image.", flag="--camera-retries", min=0)
+    settle_s: float = option(0.5, "Seconds to wait after arrival before the image.", flag="--settle", min=0)
 
 
 def open_camera(spec=None, url=None, user=None, password=None, resolution=None, timeout=(3.0, 10.0), retries=2,

@@ -22,6 +22,7 @@ import numpy as np
 
 from stages.errors import ShapesilError
 from stages.geometry.poses import ORTHO_ELEVATION_DEG, invert, look_at
+from stages.stage_options import option
 
 __all__ = [
     "ORTHO_ELEVATION_DEG", "PlannedView", "Workspace", "plan_views", "default_azimuth0",
@@ -120,11 +121,15 @@ class Workspace:
     checks every target with INVERSE and refuses those it cannot reach.
     """
 
-    max_reach: float | None = None
-    min_reach: float | None = None
-    min_z: float | None = None
-    max_z: float | None = None
-    shoulder: tuple = (0.0, 0.0, 0.0)
+    SECTION = "workspace"
+    max_reach: float | None = option(None, "Largest flange distance from the shoulder, mm.", kind="float")
+    min_reach: float | None = option(None, "Smallest flange distance from the shoulder, mm.", kind="float")
+    min_z: float | None = option(None, "Lowest flange z in the base frame, mm.", flag="--min-height", kind="float")
+    max_z: float | None = option(None, "Highest flange z in the base frame, mm.", flag="--max-height", kind="float")
+    # None: the base's origin. (Not a (0, 0, 0) default: a config file would then always carry the array, and
+    # --config reads arrays back only where shapesil_cli/options.py does, see issue 20.)
+    shoulder: tuple | None = option(None, "Shoulder (axis 2) position in the base frame, mm (default 0,0,0).", count=3,
+                                    metavar="X,Y,Z")
     model: object = None              # a JointModel: the pose must have a joint solution within its limits
     extra: dict = field(default_factory=dict)
 
@@ -137,7 +142,7 @@ class Workspace:
 
     def _cartesian(self, base_from_flange_mm):
         p = np.asarray(base_from_flange_mm, float)[:3, 3]
-        r = float(np.linalg.norm(p - np.asarray(self.shoulder, float)))
+        r = float(np.linalg.norm(p - np.asarray(self.shoulder or (0.0, 0.0, 0.0), float)))
         if self.max_reach is not None and r > self.max_reach:
             return f"flange {r:.0f} mm from the shoulder, beyond the reach of {self.max_reach:.0f} mm"
         if self.min_reach is not None and r < self.min_reach:
@@ -150,7 +155,7 @@ class Workspace:
 
     def to_dict(self):
         return {"max_reach_mm": self.max_reach, "min_reach_mm": self.min_reach, "min_z_mm": self.min_z,
-                "max_z_mm": self.max_z, "shoulder_mm": list(map(float, self.shoulder)),
+                "max_z_mm": self.max_z, "shoulder_mm": list(map(float, self.shoulder or (0.0, 0.0, 0.0))),
                 "model": None if self.model is None else self.model.describe()}
 
 
