@@ -225,7 +225,24 @@ def parameter_errors(x, solid):
 
 
 def evaluate_params(x, solid, cells=2_000_000):
-    """Compare parameter vector x (11,) with a truth Solid; returns the metrics dict."""
+    """Compare a superquadric with a truth.
+
+    Parameters
+    ----------
+    x : (11,) float array
+        The recovered superquadric.
+    solid : Solid
+        The truth (``read_truth``).
+    cells : int, optional
+        Grid cells of the IoU's stratified sampling (default 2 000 000).
+
+    Returns
+    -------
+    dict
+        ``iou``, ``volume_fraction`` (V_recovered / V_true), ``centre_error`` (and
+        relative to the truth's largest half-extent), ``parameters`` (errors modulo
+        the truth's symmetries, or None).
+    """
     x = np.asarray(x, dtype=float)
     iou, _, _ = grid_iou(x, solid, cells)
     v_true = float(solid.volume)

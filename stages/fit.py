@@ -184,10 +184,26 @@ def _to_params(R0, theta):
 
 
 def fit_points(points, options=None, progress=None):
-    """Fit the thesis's superquadric to (N, 3) points: returns ((11,) params, info dict).
+    """Fit the thesis's superquadric to a point cloud.
 
     Clouds larger than ``options.max_points`` are subsampled uniformly at random
-    (seeded, so the result is repeatable); ``progress(message)`` hears of each step.
+    (seeded, so the result is repeatable).
+
+    Parameters
+    ----------
+    points : (N, 3) float array
+        Surface points (N >= 20), any frame; the result is in the same frame and unit.
+    options : FitOptions, optional
+        Bounds, starts and iterations (default: the defaults of ``shapesil fit``).
+    progress : callable, optional
+        ``progress(message)`` hears of each step.
+
+    Returns
+    -------
+    x : (11,) float array
+        ``[a1, a2, a3, e1, e2, phi, theta, psi, px, py, pz]``.
+    info : dict
+        The cost, iterations, the start that won and warnings.
     """
     opt = options or FitOptions()
     t0 = time.perf_counter()

@@ -540,11 +540,30 @@ def _near(Ri, ti, Rj, tj, dist):
 
 
 def plan_grasps(x, gripper, plane=None, quality=None, options=None, units="m"):
-    """Grasps for superquadric ``x`` (11,) with ``gripper`` (in metres), best first.
+    """Grasps for a superquadric, best first.
 
-    plane : (4,) ``[nx, ny, nz, d]`` (unit normal, object on the +n side) or None;
-    quality : the superquadric's quality block (confidence, view coverage) or None.
-    Returns a Plan; every length in it is in ``units`` (the superquadric's).
+    Parameters
+    ----------
+    x : (11,) float array
+        The superquadric, in ``units``.
+    gripper : Gripper
+        In metres (``read_gripper``, ``preset``).
+    plane : (4,) float array, optional
+        ``[nx, ny, nz, d]`` (unit normal, object on the +n side): the table, which no
+        finger may go through.
+    quality : dict, optional
+        The superquadric's quality block (confidence, view coverage): widens the margins.
+    options : GraspOptions, optional
+        Default: the defaults of ``shapesil grasp``.
+    units : str, optional
+        The superquadric's length unit (default "m").
+
+    Returns
+    -------
+    Plan
+        ``grasps`` (dicts with ``world_from_grasp`` (4, 4), ``width``, ``opening``,
+        ``quality`` ...), ``message``, ``uncertainty``, ``candidates``, ``rejected``;
+        every length in ``units``.
     """
     opt = options or GraspOptions()
     t0 = time.perf_counter()

@@ -156,10 +156,28 @@ def refine_on_views(x_thesis, masks, views, opt, plane=None, calibration=None, p
 
 
 def reconstruct_viewset(viewset, options=None, masks=None, progress=None):
-    """The whole chain in memory; returns a ReconstructResult.
+    """The whole chain in memory: silhouettes (segmented if none are given), carve, fit, refine, quality.
 
-    ``progress``, if given, is called as ``progress(step, i, n, label)`` during
-    steps that run longer than a second (segment, carve, refine)."""
+    Parameters
+    ----------
+    viewset : ViewSet
+        The capture (``stages.formats.viewset.read_views``).
+    options : ReconstructOptions, optional
+        Every stage's options (default: the defaults, as the ``reconstruct`` command has them).
+    masks : list of (H, W) bool arrays, optional
+        One silhouette per view; default: the views' silhouette files, else ``segment`` on the images.
+    progress : callable, optional
+        Called as ``progress(step, i, n, label)`` during steps that run longer than a
+        second (segment, carve, refine).
+
+    Returns
+    -------
+    ReconstructResult
+        ``params`` (11,) the superquadric, ``thesis_params`` (11,) the thesis's fit
+        before refinement, ``points`` (N, 3) the carved cloud (world frame),
+        ``quality`` (with ``confidence``), ``fit_info``, ``carve_info``,
+        ``refine_info``, ``timings`` (s), ``warnings``.
+    """
     opt = options or ReconstructOptions()
     t = {}
     t0 = time.perf_counter()

@@ -397,7 +397,19 @@ def dumps(obj):
 
 
 def write_json(path, obj):
-    """Write ``obj`` as JSON atomically (numpy arrays and scalars converted)."""
+    """Write ``obj`` as JSON atomically (numpy arrays and scalars converted).
+
+    Parameters
+    ----------
+    path : str or Path
+        The file to write; a temporary file beside it is renamed over it.
+    obj : dict
+        A document (shapesil documents carry ``"format": "shapesil.<kind>/<version>"``).
+
+    Returns
+    -------
+    None
+    """
     try:
         text = dumps(obj)
     except ValueError as exc:  # NaN or infinity
@@ -548,6 +560,18 @@ _PLY_TYPES = {
 def write_ply(path, points, comments=()):
     """Write (N, 3) points as a binary little-endian PLY (x, y, z float32), atomically.
 
+    Parameters
+    ----------
+    path : str or Path
+        The file to write.
+    points : (N, 3) float array
+    comments : sequence of str, optional
+        Written as PLY ``comment`` lines (no newlines inside).
+
+    Returns
+    -------
+    None
+
     ``comments`` are written as PLY ``comment`` lines (no newlines inside).
     Coordinates are stored relative to nothing: float32 keeps ~7 digits, i.e.
     0.1 mm at metre-scale robot coordinates in mm, which is below what the
@@ -589,12 +613,25 @@ def ply_viewpoints(comments, path):
 
 
 def read_cloud(path, min_points=20):
-    """A point cloud for the fit: ((N, 3) points, metadata, (K, 3) sensor viewpoints).
+    """A point cloud for the fit.
 
-    ``metadata`` is the ``comment shapesil {...}`` record a carve writes
-    (``shapesil.cloud/1``: units and the carve's options and diagnostics), version-
-    checked and validated, or {} for a cloud from elsewhere; viewpoints come from
-    ``comment shapesil viewpoint X Y Z`` lines."""
+    Parameters
+    ----------
+    path : str or Path
+        A PLY file (ASCII or binary, vertices with x, y, z).
+    min_points : int, optional
+        Fewer points than this is an error (default 20, what the fit needs).
+
+    Returns
+    -------
+    points : (N, 3) float64 array
+    metadata : dict
+        The ``comment shapesil {...}`` record a carve writes (``shapesil.cloud/1``:
+        units and the carve's options and diagnostics), version-checked and
+        validated, or {} for a cloud from elsewhere.
+    viewpoints : (K, 3) float array
+        Sensor positions from ``comment shapesil viewpoint X Y Z`` lines (K may be 0).
+    """
     pts, comments = read_ply(path, min_points=min_points)
     viewpoints, comments = ply_viewpoints(comments, path)
     meta = {}

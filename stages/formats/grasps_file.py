@@ -80,7 +80,34 @@ def _grasp_entry(gr):
 
 def grasps_document(plan, gripper, x, units, superquadric=None, plane=None, plane_source=None, options=None,
                     flange=None):
-    """The ``shapesil.grasps/1`` document of a Plan (``stages.grasp.plan_grasps``)."""
+    """The ``grasps.json`` document of a plan.
+
+    Parameters
+    ----------
+    plan : Plan
+        What ``stages.grasp.plan_grasps`` returned.
+    gripper : Gripper
+        The gripper it was planned for.
+    x : (11,) float array
+        The superquadric.
+    units : str
+        Its length unit (the plan's).
+    superquadric : str or Path, optional
+        The superquadric.json it came from, recorded.
+    plane : (4,) float array, optional
+        The support plane used.
+    plane_source : str, optional
+        Where the plane came from (views.json, a flag).
+    options : dict, optional
+        The options it was planned with, recorded.
+    flange : dict, optional
+        ``flange_from_grasp``, ``world_from_base``, ``tcp_source``, ``handeye``: adds flange targets.
+
+    Returns
+    -------
+    dict
+        Ready for ``write_json``; read it back with ``read_grasps``.
+    """
     doc = {
         "format": format_string("grasps"),
         "units": units,
@@ -107,7 +134,17 @@ def grasps_document(plan, gripper, x, units, superquadric=None, plane=None, plan
 
 
 def read_grasps(path):
-    """Read a grasps.json; returns the validated document with matrices as arrays under ``_T``."""
+    """Read a grasps.json.
+
+    Parameters
+    ----------
+    path : str or Path
+
+    Returns
+    -------
+    dict
+        The validated document; each grasp's matrices also as arrays under ``_T``.
+    """
     doc = read_json(path, "grasps")
     for g in doc["grasps"]:
         g["_T"] = np.asarray(g["world_from_grasp"], float)

@@ -121,7 +121,18 @@ DEFAULT_GRIPPER = "panda"
 
 
 def preset(name=DEFAULT_GRIPPER):
-    """A built-in gripper by name (see PRESETS)."""
+    """A built-in gripper by name.
+
+    Parameters
+    ----------
+    name : str, optional
+        One of ``PRESETS`` (default "panda").
+
+    Returns
+    -------
+    Gripper
+        In metres.
+    """
     if name not in PRESETS:
         raise ShapesilError(f"unknown gripper {name!r} (built in: {', '.join(PRESETS)}; or give a gripper.json)")
     return Gripper(name=name, **PRESETS[name])
@@ -150,7 +161,17 @@ def check_gripper(g, source="gripper"):
 
 
 def read_gripper(path):
-    """Read a gripper.json (``shapesil.gripper/1``); returns a Gripper in metres."""
+    """Read a gripper.json (``shapesil.gripper/1``).
+
+    Parameters
+    ----------
+    path : str or Path
+
+    Returns
+    -------
+    Gripper
+        In metres, whatever the file's unit.
+    """
     doc = read_json(path, "gripper")
     return gripper_from_dict(doc, str(path)).in_units("m")
 

@@ -106,6 +106,18 @@ def _load_mesh(d, what, base_file, pose, color):
 
 
 def read_truth(path):
-    """Read a truth.json: returns (Solid, document)."""
+    """Read a truth.json (a simulated capture's ground truth).
+
+    Parameters
+    ----------
+    path : str or Path
+
+    Returns
+    -------
+    solid : Solid
+        With ``contains(points)``, ``volume``, ``mesh()``, ``equivalent_superquadric()``.
+    doc : dict
+        The document.
+    """
     doc = read_json(path, "truth")
     return solid_from_dict(doc["object"], f"{path}: object", path), doc

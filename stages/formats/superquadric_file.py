@@ -8,7 +8,26 @@ from stages.geometry import superquadric as sq
 
 
 def superquadric_document(x, units="m", fit=None, quality=None, extra=None):
-    """The ``shapesil.superquadric/1`` document for parameter vector ``x``."""
+    """The ``superquadric.json`` document of a superquadric.
+
+    Parameters
+    ----------
+    x : (11,) float array
+        ``[a1, a2, a3, e1, e2, phi, theta, psi, px, py, pz]``.
+    units : str, optional
+        The length unit of ``x`` (default "m").
+    fit : dict, optional
+        How it was made (``fit_info``, the options, the views it came from).
+    quality : dict, optional
+        The quality block (``ReconstructResult.quality``).
+    extra : dict, optional
+        Other top-level keys.
+
+    Returns
+    -------
+    dict
+        Ready for ``write_json``; read it back with ``read_superquadric``.
+    """
     doc = {
         "format": format_string("superquadric"),
         "units": units,
@@ -26,6 +45,18 @@ def superquadric_document(x, units="m", fit=None, quality=None, extra=None):
 
 
 def read_superquadric(path):
-    """Read a superquadric.json: returns ((11,) parameter vector, document)."""
+    """Read a superquadric.json.
+
+    Parameters
+    ----------
+    path : str or Path
+
+    Returns
+    -------
+    x : (11,) float array
+        The parameter vector.
+    doc : dict
+        The validated document (``units``, ``volume``, ``fit``, ``quality`` ...).
+    """
     doc = read_json(path, "superquadric")
     return sq.params_to_vector(doc["params"], str(path)), doc

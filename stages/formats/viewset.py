@@ -134,7 +134,20 @@ def truth_reference(views_path):
 
 
 def read_views(path):
-    """Read and check a views.json; errors name the file and the view."""
+    """Read and check a views.json; errors name the file and the view.
+
+    Parameters
+    ----------
+    path : str or Path
+        A ``views.json`` (``shapesil.views/1``) or the folder holding one.
+
+    Returns
+    -------
+    ViewSet
+        ``.views``: one View per image (``name``, ``camera`` with ``K`` (3, 3) and
+        ``dist`` (5,), ``world_from_camera`` (4, 4), ``image`` and ``silhouette`` paths);
+        ``.units`` the length unit; ``.path`` the file read.
+    """
     path = Path(path)
     if path.is_dir():
         path = path / "views.json"
@@ -190,9 +203,23 @@ def views_to_dict(viewset, folder):
 
 
 def write_views(path, viewset, path_folder=None):
-    """Write a views.json atomically. Paths are made relative to ``path_folder``
-    (default: the file's own folder; pass the final folder when writing into a
-    temporary one that will be renamed)."""
+    """Write a views.json atomically.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file to write (its folder is created).
+    viewset : ViewSet
+        The views, as ``read_views`` returns them.
+    path_folder : str or Path, optional
+        Image and silhouette paths are written relative to this folder (default:
+        the file's own; pass the final folder when writing into a temporary one
+        that will be renamed).
+
+    Returns
+    -------
+    None
+    """
     path = Path(path)
     folder = Path(path_folder) if path_folder is not None else path.parent
     write_json(path, views_to_dict(viewset, folder))
