@@ -157,7 +157,11 @@ def run_confidence(seeds, args):
 
     print(f"confidence suite, {args.seeds} seeds ({len(seeds)} per group), default options")
     print(f"{'group':<22}{'seed':>5} {'kind':<13}{'IoU':>7}{'conf':>7}")
-    groups = rs.CONFIDENCE_GROUPS + rs.CONFIDENCE_APART
+    groups = tuple(args.groups.split(",")) if args.groups else rs.CONFIDENCE_GROUPS + rs.CONFIDENCE_APART
+    unknown = set(groups) - set(rs.CONFIDENCE_GROUPS + rs.CONFIDENCE_APART)
+    if unknown:
+        raise SystemExit(f"--groups: unknown {', '.join(sorted(unknown))} (known: "
+                         f"{', '.join(rs.CONFIDENCE_GROUPS + rs.CONFIDENCE_APART)})")
     if args.rows_from:   # the recorded reconstructions, their confidence recomputed with today's constants
         from stages.confidence import confidence_from
 
@@ -174,12 +178,14 @@ def run_confidence(seeds, args):
     iou = np.array([r["iou"] for r in main])
     conf = np.array([r["confidence"] for r in main])
     good = iou >= 0.95
-    not_one = np.array([r["kind"] in ("L-shape", "two parts") for r in main])
-    rho = spearmanr(conf, iou).correlation
+    not_one = np.array([r["kind"] in ("L-shape", "two parts") for r in main], bool)
+    rho = spearmanr(conf, iou).correlation if len(main) > 1 else float("nan")
     print(f"\n{len(main)} scenes in the confidence suite ({args.seeds} seeds), and {len(rows) - len(main)} "
           f"checked apart (narrow views, thin objects)")
     for g in rs.CONFIDENCE_GROUPS:
         sel = [r for r in main if r["group"] == g]
+        if not sel:
+            continue
         print(f"  {g:<22} IoU {np.mean([r['iou'] for r in sel]):.3f} (min {min(r['iou'] for r in sel):.3f})  "
               f"confidence {np.mean([r['confidence'] for r in sel]):.2f} (min {min(r['confidence'] for r in sel):.2f}, "
               f"max {max(r['confidence'] for r in sel):.2f})")
@@ -198,6 +204,10 @@ def run_confidence(seeds, args):
               f"{share:.0%} reach IoU 0.9 -> {'met' if abs(tc.mean() - share) <= tol else 'NOT met'} (within "
               f"{tol:.2f}, two standard errors); "
               f"max {worst:.2f} below IoU 0.9 -> {'met' if worst < 0.8 else 'NOT met'} (< 0.8)")
+    if not good.any() or not not_one.any():   # a few groups only: the suite's checks need them all
+        if args.fit:
+            print_fit(main, f"seeds {args.seeds}")
+        return
     print(f"confidence >= 0.7 on every scene with IoU >= 0.95: min {conf[good].min():.2f} over {good.sum()} scenes "
           f"-> {'met' if conf[good].min() >= 0.7 else 'NOT met'}")
     print(f"confidence <= 0.3 on the L-shapes and two parts: max {conf[not_one].max():.2f} over {not_one.sum()} "
@@ -300,6 +310,7 @@ def main():
     ap.add_argument("--fit-from", metavar="FILE", nargs="?", const=str(FIT_ROWS),
                     help="confidence: refit on the rows of a --dump file (default: bench/confidence_fit_rows.json, "
                     "the rows the shipped constants were fitted on) without reconstructing anything")
+    ap.add_argument("--groups", metavar="G1,G2", help="confidence: only these groups (e.g. thin)")
     ap.add_argument("--rows-from", metavar="FILE", help="confidence: take the reconstructions' features and IoUs "
                     "from a --dump file instead of reconstructing (the confidences recomputed with the shipped constants)")
     ap.add_argument("--dump", metavar="FILE", help="confidence: write every row (with the confidence's features) as JSON")

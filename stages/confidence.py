@@ -25,15 +25,17 @@ of four measurable things, times a factor for the position error (below),
            + B_CAMERAS log(largest camera correction / its prior + 0.1)
            + B_TWO [two views]
 
-fitted (``bench/bench_realistic.py --suite confidence --fit``, ridge 0.5) on
-seeds 0-11 of the confidence suite (``stages.sim.realistic_suite.confidence_case``:
-realistic scenes, poses off by 0.5 deg, spoilt masks, one view's silhouette
-wrong, two views, grey and white objects, objects no single superquadric
-describes) and checked on seeds it never saw: 12-23 (min 0.80 where the IoU is
-0.95 or more, max 0.12 on L-shapes and two parts, Spearman 0.67), 500-511 (0.66,
-0.11, 0.75: two scenes under the 0.7 bar) and 600-611 (0.82, 0.08, 0.77). A refit
-on 0-23 weighs the two-view failures more and would put good two-view scenes
-under 0.7, so this one stays. What each term says: a view the superquadric
+fitted (``bench/bench_realistic.py --suite confidence --fit``, ridge 0.5, the
+rows kept in ``bench/confidence_fit_rows.json``) on seeds 0-11 of the confidence
+suite (``stages.sim.realistic_suite.confidence_case``: realistic scenes, poses
+off by 0.5 deg, spoilt masks, one view's silhouette wrong, two views, grey and
+white objects, objects no single superquadric describes). On those seeds: min
+0.63 where the IoU is 0.95 or more (two-view and 0.5-deg scenes; the constants
+fitted on an earlier pipeline gave 0.71 there, but could not be reproduced), max
+0.14 on L-shapes and two parts, Spearman 0.75; of the scenes at 0.7-0.95, 90 %
+reach IoU 0.9. Which seeds were used for what: ``bench/seeds.md``.
+
+What each term says: a view the superquadric
 does not explain (recall) means the object is not one superquadric or a blob was
 merged, which spoils the fit; one view alone disagreeing otherwise (the second
 worst still agreeing) is usually that view's segmentation, which the robust fit
@@ -47,9 +49,9 @@ leave (which no view shows) keeps the IoU at 0.9 (``position_factor``): about 1
 for anything more than a few centimetres thick at the usual distances, well
 under 1 for a plate or a disc a few millimetres thick, whose IoU a millimetre of
 position error halves. On the confidence suite's thin group (plates, discs, flat
-bars 3-15 % as thick as long; seeds 0-23 and 600-611, on which CENTRE_K was
-chosen) the mean confidence is 0.48 where 44 % reach IoU 0.9 (without the
-factor: 0.86). ``reconstruct`` warns below 0.5.
+bars 3-15 % as thick as long; CENTRE_K was chosen on seeds 0-23 and 600-611)
+the fresh seeds 2000-2011 give a mean confidence of 0.46 where 50 % reach IoU
+0.9. ``reconstruct`` warns below 0.5.
 """
 
 from __future__ import annotations
@@ -65,8 +67,11 @@ WARN_BELOW = 0.5
 IOU_SHIFT_MARGIN = 0.105   # a shift of 0.105 half-sizes along one axis leaves IoU 0.9
 CENTRE_K = 0.5             # the position error per axis over the cameras' RMS pose sigma (see position_spread)
 NARROW_BELOW = 0.2          # view coverage below which the depth is not observable (views within ~30 deg)
-# the logistic model of P(IoU >= 0.9); fitted on the confidence suite's tuning seeds (0-11), ridge 0.5
-B0, B_RECALL, B_SECOND, B_CAMERAS, B_TWO = -8.2603, -1.3131, -0.9804, -1.3683, -2.3741
+# the logistic model of P(IoU >= 0.9); fitted on the confidence suite's fit seeds (0-11), ridge 0.5, on the rows
+# in bench/confidence_fit_rows.json (``bench_realistic.py --suite confidence --fit-from`` reproduces these; --fit
+# reconstructs the seeds again). Refitted after the refinement's polish and bounded search: the constants shipped
+# before (-8.2603, -1.3131, -0.9804, -1.3683, -2.3741) came from the pipeline of that time and could not be reproduced
+B0, B_RECALL, B_SECOND, B_CAMERAS, B_TWO = -7.7336, -1.2118, -0.9733, -1.8173, -3.2136
 MEANING = ("estimated probability that the volumetric IoU with the true object is at least 0.9 (a logistic model of "
            "the views' agreement, the camera corrections and the number of views, calibrated on simulated scenes "
            "with segmentation errors, pose errors, two views and objects no single superquadric describes); "

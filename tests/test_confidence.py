@@ -1,5 +1,7 @@
 """The confidence in every superquadric.json: high for one-superquadric objects, clearly lower otherwise."""
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -158,20 +160,44 @@ def test_the_position_factor_trusts_a_box_and_not_a_plate_a_few_millimetres_thic
 
 @pytest.mark.slow
 def test_thin_objects_get_the_odds_not_a_verdict():
-    """Plates, discs and flat bars (held-out seeds 600-611 of the thin group): their IoU is decided by
-    the cameras' position error, which no view shows, so the confidence must be the odds (measured: mean
-    0.53 where 9 of 12 reach IoU 0.9; at most 0.54 below 0.9; the bench pools 48 such scenes for the
-    calibration: over seeds 0-23, 600-611 and 700-711, mean 0.46 where 44 % reach it). Before the position
-    factor: mean 0.88 on these 12."""
+    """Plates, discs and flat bars (fresh seeds 2000-2011 of the thin group, never tuned on: CENTRE_K was
+    chosen on 0-23 and 600-611, see bench/seeds.md): their IoU is decided by the cameras' position error,
+    which no view shows, so the confidence must be the odds. Measured (bench_realistic.py --suite confidence
+    --groups thin --seeds 2000-2011): mean 0.46 where 6 of 12 reach IoU 0.9; at most 0.61 below 0.9."""
     from stages.sim.realistic_suite import accuracy_row, confidence_case
 
     rows = []
-    for seed in range(600, 612):
+    for seed in range(2000, 2012):
         cap, masks = confidence_case("thin", seed)
         r = reconstruct_viewset(cap.views, ReconstructOptions(), masks=masks)
         rows.append((accuracy_row(r.params, cap.scene.solid, 300_000)["iou"], r.quality["confidence"]))
         print(f"\nthin {seed} {cap.doc['suite']['kind']:<9} IoU {rows[-1][0]:.3f} confidence {rows[-1][1]:.2f}")
     iou, conf = np.array(rows).T
-    assert np.mean(iou >= 0.9) >= 0.5  # the scenes are fair: most thin objects are recovered well
-    assert 0.45 <= conf.mean() <= 0.62
-    assert conf[iou < 0.9].max() <= 0.6
+    share = np.mean(iou >= 0.9)
+    assert share >= 5 / 12                       # the scenes are fair: half the thin objects are recovered well
+    assert 0.41 <= conf.mean() <= 0.51 and abs(conf.mean() - share) <= 0.1
+    assert conf[iou < 0.9].max() <= 0.65
+
+
+def test_the_shipped_constants_are_the_fit_of_the_recorded_rows():
+    """The model's coefficients are what bench/confidence_fit.py fits on the rows recorded from the fit
+    seeds (bench/confidence_fit_rows.json), to the digit; and the bench's inputs are the model's: the
+    confidence recomputed from each row's features is the product's."""
+    import importlib.util
+    import math
+
+    from stages import confidence as cf
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "confidence_fit.py"
+    spec = importlib.util.spec_from_file_location("confidence_fit", path)
+    fit = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fit)
+    rows = fit.read_rows()
+    assert len(rows) == 84 and {r["seed"] for r in rows} == set(range(12))
+    assert fit.fit_model(rows) == (cf.B0, cf.B_RECALL, cf.B_SECOND, cf.B_CAMERAS, cf.B_TWO)
+    b = np.array([cf.B_RECALL, cf.B_SECOND, cf.B_CAMERAS, cf.B_TWO])
+    for r in rows:
+        f = r["features"]
+        p = 1 / (1 + math.exp(-(cf.B0 + b @ fit.design(f))))
+        p *= 0.5 if f["view_coverage"] < cf.NARROW_BELOW else 1.0
+        assert cf.confidence_from(f) == pytest.approx(p * cf.position_factor(f["position_spread"]), rel=1e-12)
