@@ -149,3 +149,34 @@ def test_the_simulators_lens_is_opencv_and_the_camera_model_agrees_with_it():
     assert np.abs(ours - opencv).max() < 1e-8
     back = cam.pixels_to_normalized(opencv)  # the pipeline's inverse recovers OpenCV's forward model
     assert np.abs(back - xy).max() < 1e-9
+
+
+def test_the_realistic_suites_pose_error_conditions():
+    """realistic_suite.POSE_ERRORS: "half" and "twice" turn every camera by exactly half and twice the
+    prior's 0.2 deg and move it by 0.1 / 0.4 % of its distance; "heavy-tailed" scales each by |t_3| over
+    its median, so half the cameras are off by less than the prior and a few by several times it."""
+    from stages.geometry.poses import look_at
+    from stages.sim.realistic_suite import POSE_ERRORS, pose_error
+
+    target = np.array([0.6, 0.1, 0.05])
+    T = look_at(target + [0.3, 0.0, 0.2], target)
+    dist = float(np.linalg.norm(T[:3, 3] - target))
+
+    def errors(name, n):
+        deg, fraction, dof = POSE_ERRORS[name]
+        rng = np.random.default_rng(11)
+        out = []
+        for _ in range(n):
+            P = pose_error(T, rng, target, deg, fraction, dof)
+            turn = math.degrees(math.acos(np.clip((np.trace(T[:3, :3].T @ P[:3, :3]) - 1) / 2, -1, 1)))
+            out.append((turn, np.linalg.norm(P[:3, 3] - T[:3, 3]) / dist))
+        return np.array(out)
+
+    for name, (deg, frac) in {"prior": (0.2, 0.002), "half": (0.1, 0.001), "twice": (0.4, 0.004)}.items():
+        e = errors(name, 20)
+        assert np.allclose(e[:, 0], deg, atol=1e-6) and np.allclose(e[:, 1], frac, rtol=1e-9), name
+    e = errors("heavy-tailed", 4000)
+    assert np.median(e[:, 0]) == pytest.approx(0.2, rel=0.06) and np.median(e[:, 1]) == pytest.approx(0.002, rel=0.06)
+    # one in ten more than 3.08 times the prior (|t_3|'s 0.95 quantile 2.353 over its median 0.765), one in fifty 5.94
+    assert np.mean(e[:, 0] > 0.2 * 3.077) == pytest.approx(0.10, abs=0.015)
+    assert np.mean(e[:, 0] > 0.2 * 5.936) == pytest.approx(0.02, abs=0.008)

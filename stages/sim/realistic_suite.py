@@ -45,7 +45,7 @@ POSE_ERROR_FRACTION = 0.002
 # the pose-error conditions: the refinement's prior (``refine.DEFAULT_POSE_SIGMA``) assumes the first; in the
 # others it is wrong: every camera off by half or twice as much, or a heavy tail (each camera's turn and shift
 # scaled by |t| of a Student-t with 3 degrees of freedom over its median, 0.765: the typical camera off by the
-# prior, one in ten more than 2.4 times it, one in fifty more than 4.5 times). name -> (deg, fraction, t dof)
+# prior, one in ten more than 3.1 times it, one in fifty more than 5.9 times). name -> (deg, fraction, t dof)
 POSE_ERRORS = {"prior": (POSE_ERROR_DEG, POSE_ERROR_FRACTION, None),
                "half": (POSE_ERROR_DEG / 2, POSE_ERROR_FRACTION / 2, None),
                "twice": (POSE_ERROR_DEG * 2, POSE_ERROR_FRACTION * 2, None),
