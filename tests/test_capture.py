@@ -661,3 +661,34 @@ def test_target_from_an_overview_image(tmp_path):
             assert np.hypot(*(uv - v.camera.K[:2, 2])) < 6.0
     finally:
         r.stop()
+
+
+def test_print_config_then_config_round_trips_the_option_groups(tmp_path):
+    """capture's settings are declared once, in four groups ([camera], [robot], [workspace], [views]);
+    --print-config writes them and --config reads them back to the same text. The password is never written."""
+    args = ["capture", "--print-config", "--speed", "30", "--poll-interval", "0.02", "--min-height", "120",
+            "--camera-timeout", "3", "--settle", "0.2", "--view-count", "4", "--distance", "0.4",
+            "--camera-password", "secret"]
+    res = CliRunner().invoke(cli, args)
+    assert res.exit_code == 0, res.output
+    text = res.stdout
+    for table, line in (("[camera]", "settle_s = 0.2"), ("[robot]", "speed_percent = 30.0"),
+                        ("[robot]", "poll_interval_s = 0.02"), ("[workspace]", "min_z = 120.0"),
+                        ("[views]", "n_views = 4"), ("[views]", "distance = 0.4")):
+        assert table in text and line in text, line
+    assert "secret" not in text and "camera_password" not in text
+    (tmp_path / "capture.toml").write_text(text)
+    again = CliRunner().invoke(cli, ["capture", "--config", str(tmp_path / "capture.toml"), "--print-config"])
+    assert again.exit_code == 0, again.output
+    assert again.stdout == text
+
+
+@pytest.mark.xfail(strict=True, reason="--config reads TOML arrays back only once shapesil_cli/options.py does "
+                                       "(issue 20); remove this mark then")
+def test_print_config_then_config_round_trips_target_and_shoulder(tmp_path):
+    res = CliRunner().invoke(cli, ["capture", "--print-config", "--target", "0.6,-0.4,0.3", "--shoulder", "0,0,400"])
+    assert res.exit_code == 0 and "target = [0.6, -0.4, 0.3]" in res.stdout and "shoulder = [0.0, 0.0, 400.0]" in res.stdout
+    (tmp_path / "capture.toml").write_text(res.stdout)
+    again = CliRunner().invoke(cli, ["capture", "--config", str(tmp_path / "capture.toml"), "--print-config"])
+    assert again.exit_code == 0, again.output
+    assert again.stdout == res.stdout
