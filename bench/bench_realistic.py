@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/bench_realistic.py [--suite accuracy|confidence|tabletop] [--seeds held-out|tuning|700-723]
                                               [--limit N] [--jobs 2] [--fit]
+                                              [--pose-error prior|half|twice|heavy-tailed]
 
 ``--suite accuracy`` (default), each scene of ``stages/sim/realistic_suite.py``:
 realistic renders (clutter, shading, distractors, noise, JPEG), silhouettes by
@@ -11,7 +12,9 @@ IoU (the recovered centre moved onto the true one: shape and size alone), centre
 error as a fraction of the truth's largest half-extent, the confidence, the
 refinement's time; and the same images with the exact poses, so the cost of the
 pose error shows, and the renderer's exact silhouettes with the wrong poses, so
-what the pose error leaves with perfect silhouettes shows too. Targets (issue
+what the pose error leaves with perfect silhouettes shows too. ``--pose-error``
+makes the cameras' error other than the refinement's prior assumes: half or
+twice as large, or heavy-tailed (``realistic_suite.POSE_ERRORS``). Targets (issue
 11, held-out seeds): IoU mean >= 0.965, every scene >= 0.94; shape IoU mean >=
 0.985, every scene >= 0.97; centre error <= 3 % of the largest half-extent.
 
@@ -23,8 +26,10 @@ bars). Checks: confidence >= 0.7 on every scene with IoU >= 0.95, <= 0.3 on the
 L-shapes and two parts, Spearman rank correlation with the IoU >= 0.6; on the
 thin objects, whose IoU the cameras' unseen position error decides, the mean
 confidence within two standard errors (at least 0.1) of the share that reaches IoU 0.9, and no confidence of
-0.8 or more below it. ``--fit`` refits the logistic model on the
-chosen seeds (do it on the tuning seeds) and prints its coefficients.
+0.8 or more below it. ``--fit`` refits the logistic model (``confidence_fit.py``) on the
+fit seeds (0-11, or the seeds given) and prints its coefficients beside the shipped
+ones; ``--fit-from`` refits on the rows recorded in ``bench/confidence_fit_rows.json``
+(what the shipped constants were fitted on). Seeds: ``bench/seeds.md``.
 
 ``--suite tabletop``: two views of a 16x6x21 cm box standing on a table, 0.55 m
 away, optical axes 23 deg apart, realistic renders, pose errors, with the
@@ -48,21 +53,27 @@ from stages.reconstruct import ReconstructOptions, reconstruct_viewset  # noqa: 
 from stages.segment import SegmentOptions, cameras_of, segment_images  # noqa: E402
 from stages.sim import realistic_suite as rs  # noqa: E402
 
-from seed_lists import parse_seeds  # noqa: E402  (bench/, beside this script)
+from confidence_fit import FIT_ROWS, RIDGE, fit_model, load_rows, read_rows, write_rows  # noqa: E402  (bench/, beside this script)
+from seed_lists import parse_seeds  # noqa: E402
 
+POSE_ERROR_TEXT = {"prior": "0.2 deg / 0.2 %", "half": "0.1 deg / 0.1 % (half the prior)",
+                   "twice": "0.4 deg / 0.4 % (twice the prior)",
+                   "heavy-tailed": "heavy-tailed, |Student-t(3)| over its median times 0.2 deg / 0.2 %"}
 TARGETS = {"iou_mean": 0.965, "iou_min": 0.94, "shape_mean": 0.985, "shape_min": 0.97, "centre_max": 0.03}
 SEEDS = {
     "accuracy": {"tuning": rs.TUNING_SEEDS, "held-out": rs.HELD_OUT_SEEDS},
-    "confidence": {"tuning": rs.CONFIDENCE_TUNING_SEEDS, "held-out": rs.CONFIDENCE_HELD_OUT_SEEDS},
+    "confidence": {"tuning": rs.CONFIDENCE_TUNING_SEEDS, "held-out": rs.CONFIDENCE_HELD_OUT_SEEDS,
+                   "fit": rs.CONFIDENCE_FIT_SEEDS},
     "tabletop": {"tuning": rs.TABLETOP_TUNING_SEEDS, "held-out": rs.TABLETOP_HELD_OUT_SEEDS},
 }
 
 
 # --- accuracy --------------------------------------------------------------------------------
 
-def accuracy_seed(seed, exact_poses=True, views=3):
+def accuracy_seed(seed, exact_poses=True, views=3, pose_error="prior"):
+    deg, fraction, dof = rs.POSE_ERRORS[pose_error]
     t0 = time.perf_counter()
-    cap = rs.realistic_capture(seed, views=views)
+    cap = rs.realistic_capture(seed, views=views, angle_deg=deg, fraction=fraction, tail_dof=dof)
     t_render = time.perf_counter() - t0
     t0 = time.perf_counter()
     masks, _ = segment_images(cap.images, "auto", SegmentOptions().method_options(), cameras=cameras_of(cap.views))
@@ -72,7 +83,9 @@ def accuracy_seed(seed, exact_poses=True, views=3):
     r = reconstruct_viewset(cap.views, ReconstructOptions(), masks=masks)
     t_rec = time.perf_counter() - t0
     row = rs.accuracy_row(r.params, cap.scene.solid)
-    row.update({"seed": seed, "kind": cap.doc["suite"]["kind"], "colour": cap.doc["suite"]["colour"],
+    turns = [math.degrees(math.acos(np.clip((np.trace(a.world_from_camera[:3, :3].T @ b.world_from_camera[:3, :3]) - 1) / 2,
+                                            -1, 1))) for a, b in zip(cap.true_views.views, cap.views.views)]
+    row.update({"seed": seed, "camera_turns_deg": turns, "kind": cap.doc["suite"]["kind"], "colour": cap.doc["suite"]["colour"],
                 "confidence": r.quality["confidence"], "sil_iou_min": sil_iou, "t_render": t_render, "t_segment": t_seg,
                 "t_reconstruct": t_rec, "t_refine": r.timings.get("refine", 0.0),
                 "start": r.refine_info["start"] + (" [dogbox]" if r.refine_info.get("solver") == "dogbox" else "")})
@@ -87,10 +100,11 @@ def accuracy_seed(seed, exact_poses=True, views=3):
 
 def run_accuracy(seeds, args):
     print(f"realistic suite, {args.seeds} seeds ({len(seeds)} scenes): realistic renders, segment auto, "
-          f"poses off by 0.2 deg / 0.2 %, {args.views} views, default options")
+          f"poses off: {POSE_ERROR_TEXT[args.pose_error]} (the refinement's prior: 0.2 deg / 0.2 %), "
+          f"{args.views} views, default options")
     print(f"{'seed':>5} {'kind':<13}{'colour':<8}{'IoU':>7}{'shape':>7}{'centre%':>8}{'conf':>6}{'exact':>7}{'ex.sil':>7}"
           f"{'sil min':>8}{'refine ms':>10}  start")
-    rows = list(_each(accuracy_seed, [(s, not args.no_exact, args.views) for s in seeds], args.jobs, _print_accuracy))
+    rows = list(_each(accuracy_seed, [(s, not args.no_exact, args.views, args.pose_error) for s in seeds], args.jobs, _print_accuracy))
     iou = np.array([r["iou"] for r in rows])
     shape = np.array([r["shape_iou"] for r in rows])
     centre = np.array([r["centre_error_relative"] for r in rows])
@@ -110,6 +124,9 @@ def run_accuracy(seeds, args):
         print(f"exact silhouettes (same poses): IoU mean {es.mean():.4f}, min {es.min():.4f}; of the {int(low.sum())} "
               f"scene(s) under {TARGETS['iou_min']}, {int((low & (es < TARGETS['iou_min'])).sum())} are under it with "
               "the exact silhouettes too (the pose error alone)")
+    turns = np.concatenate([r["camera_turns_deg"] for r in rows])
+    print(f"cameras turned (the error given): median {np.median(turns):.2f} deg, p90 {np.percentile(turns, 90):.2f}, "
+          f"max {turns.max():.2f}")
     print(f"confidence: min {min(r['confidence'] for r in rows):.2f}")
     print(f"refine:     median {1000 * np.median(t_ref):.0f} ms, p90 {1000 * np.percentile(t_ref, 90):.0f} ms")
     ok = (iou.mean() >= TARGETS["iou_mean"] and iou.min() >= TARGETS["iou_min"] and shape.mean() >= TARGETS["shape_mean"]
@@ -140,24 +157,35 @@ def run_confidence(seeds, args):
 
     print(f"confidence suite, {args.seeds} seeds ({len(seeds)} per group), default options")
     print(f"{'group':<22}{'seed':>5} {'kind':<13}{'IoU':>7}{'conf':>7}")
-    groups = rs.CONFIDENCE_GROUPS + rs.CONFIDENCE_APART
-    work = [(g, s) for g in groups for s in seeds]
-    rows = list(_each(confidence_seed, work, args.jobs, _print_confidence))
-    if args.dump:
-        import json
+    groups = tuple(args.groups.split(",")) if args.groups else rs.CONFIDENCE_GROUPS + rs.CONFIDENCE_APART
+    unknown = set(groups) - set(rs.CONFIDENCE_GROUPS + rs.CONFIDENCE_APART)
+    if unknown:
+        raise SystemExit(f"--groups: unknown {', '.join(sorted(unknown))} (known: "
+                         f"{', '.join(rs.CONFIDENCE_GROUPS + rs.CONFIDENCE_APART)})")
+    if args.rows_from:   # the recorded reconstructions, their confidence recomputed with today's constants
+        from stages.confidence import confidence_from
 
-        with open(args.dump, "w") as f:
-            json.dump(rows, f)
+        rows = [dict(r, confidence=confidence_from(r["features"])) for r in load_rows(args.rows_from)
+                if r["seed"] in seeds]
+        for r in rows:
+            _print_confidence(r)
+    else:
+        work = [(g, s) for g in groups for s in seeds]
+        rows = list(_each(confidence_seed, work, args.jobs, _print_confidence))
+    if args.dump:
+        write_rows(args.dump, rows, seeds)
     main = [r for r in rows if r["group"] not in rs.CONFIDENCE_APART]
     iou = np.array([r["iou"] for r in main])
     conf = np.array([r["confidence"] for r in main])
     good = iou >= 0.95
-    not_one = np.array([r["kind"] in ("L-shape", "two parts") for r in main])
-    rho = spearmanr(conf, iou).correlation
+    not_one = np.array([r["kind"] in ("L-shape", "two parts") for r in main], bool)
+    rho = spearmanr(conf, iou).correlation if len(main) > 1 else float("nan")
     print(f"\n{len(main)} scenes in the confidence suite ({args.seeds} seeds), and {len(rows) - len(main)} "
           f"checked apart (narrow views, thin objects)")
     for g in rs.CONFIDENCE_GROUPS:
         sel = [r for r in main if r["group"] == g]
+        if not sel:
+            continue
         print(f"  {g:<22} IoU {np.mean([r['iou'] for r in sel]):.3f} (min {min(r['iou'] for r in sel):.3f})  "
               f"confidence {np.mean([r['confidence'] for r in sel]):.2f} (min {min(r['confidence'] for r in sel):.2f}, "
               f"max {max(r['confidence'] for r in sel):.2f})")
@@ -176,6 +204,10 @@ def run_confidence(seeds, args):
               f"{share:.0%} reach IoU 0.9 -> {'met' if abs(tc.mean() - share) <= tol else 'NOT met'} (within "
               f"{tol:.2f}, two standard errors); "
               f"max {worst:.2f} below IoU 0.9 -> {'met' if worst < 0.8 else 'NOT met'} (< 0.8)")
+    if not good.any() or not not_one.any():   # a few groups only: the suite's checks need them all
+        if args.fit:
+            print_fit(main, f"seeds {args.seeds}")
+        return
     print(f"confidence >= 0.7 on every scene with IoU >= 0.95: min {conf[good].min():.2f} over {good.sum()} scenes "
           f"-> {'met' if conf[good].min() >= 0.7 else 'NOT met'}")
     print(f"confidence <= 0.3 on the L-shapes and two parts: max {conf[not_one].max():.2f} over {not_one.sum()} "
@@ -188,29 +220,19 @@ def run_confidence(seeds, args):
             print(f"  confidence in [{lo:.2f}, {min(hi, 1):.2f}): {sel.sum():3d} scenes, share with IoU >= 0.9: "
                   f"{np.mean(iou[sel] >= 0.9):.2f}")
     if args.fit:
-        fit_model(main)
+        print_fit(main, f"seeds {args.seeds}")
 
 
-def fit_model(rows, ridge=0.5):
-    """Refit the logistic model of P(IoU >= 0.9) on ``rows`` and print its coefficients."""
-    from scipy.optimize import minimize
+def print_fit(rows, what):
+    """Fit the model on ``rows`` and print its coefficients beside the shipped ones."""
+    from stages import confidence as cf
 
-    f = [r["features"] for r in rows]
-    X = np.array([[np.log(1 - q["worst_recall"] + 1e-3), np.log(1 - q["second_worst_view_iou"] + 1e-3),
-                   np.log(q["camera_correction_ratio"] + 0.1), float(q["views"] == 2)] for q in f])
-    t = np.array([r["iou"] >= 0.9 for r in rows], float)
-    mu, sd = X.mean(0), X.std(0) + 1e-9
-    Z = (X - mu) / sd
-
-    def nll(b):
-        p = np.clip(1 / (1 + np.exp(-(b[0] + Z @ b[1:]))), 1e-9, 1 - 1e-9)
-        return -np.sum(t * np.log(p) + (1 - t) * np.log(1 - p)) + ridge * np.sum(b[1:] ** 2)
-
-    b = minimize(nll, np.zeros(5)).x
-    raw = b[1:] / sd
-    b0 = b[0] - np.sum(b[1:] * mu / sd)
-    print("\nfitted (stages/confidence.py): B0, B_RECALL, B_SECOND, B_CAMERAS, B_TWO = "
-          + ", ".join(f"{v:.4f}" for v in [b0, *raw]))
+    fitted = fit_model(rows)
+    shipped = (cf.B0, cf.B_RECALL, cf.B_SECOND, cf.B_CAMERAS, cf.B_TWO)
+    print(f"\nfitted on {what} ({len(rows)} rows), ridge {RIDGE}: B0, B_RECALL, B_SECOND, B_CAMERAS, B_TWO = "
+          + ", ".join(f"{v:.4f}" for v in fitted))
+    print("shipped (stages/confidence.py):                " + ", ".join(f"{v:.4f}" for v in shipped)
+          + ("  -> the same" if fitted == shipped else "  -> DIFFERENT"))
 
 
 def _print_confidence(r):
@@ -273,16 +295,31 @@ def _each(fn, work, jobs, show):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--suite", choices=("accuracy", "confidence", "tabletop"), default="accuracy")
-    ap.add_argument("--seeds", default="held-out",
-                    help="held-out, tuning, or fresh seeds such as 700-723 or 700,705 (scenes nobody has looked at)")
+    ap.add_argument("--seeds", default=None,
+                    help="held-out (the default), tuning, fit (confidence: the fit's seeds, the default with --fit), or fresh seeds such as 700-723 or 700,705 (scenes nobody has looked at)")
     ap.add_argument("--limit", type=int, default=None, help="only the first N seeds of the set")
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--no-exact", action="store_true", help="accuracy: skip the exact-pose comparison run")
     ap.add_argument("--views", type=int, default=3, help="accuracy: views per scene, spread evenly in azimuth "
                     "(the targets are for three)")
-    ap.add_argument("--fit", action="store_true", help="confidence: refit the model on these seeds")
-    ap.add_argument("--dump", metavar="FILE", help="write every row (with the confidence's features) as JSON")
+    ap.add_argument("--pose-error", choices=tuple(rs.POSE_ERRORS), default="prior",
+                    help="accuracy: how far the cameras are off: as the refinement's prior assumes (0.2 deg / 0.2 %%), "
+                    "half or twice that, or heavy-tailed (Student-t, 3 degrees of freedom, median the prior)")
+    ap.add_argument("--fit", action="store_true", help="confidence: refit the model on these seeds (default: the "
+                    "fit seeds, realistic_suite.CONFIDENCE_FIT_SEEDS, which reproduce the shipped constants)")
+    ap.add_argument("--fit-from", metavar="FILE", nargs="?", const=str(FIT_ROWS),
+                    help="confidence: refit on the rows of a --dump file (default: bench/confidence_fit_rows.json, "
+                    "the rows the shipped constants were fitted on) without reconstructing anything")
+    ap.add_argument("--groups", metavar="G1,G2", help="confidence: only these groups (e.g. thin)")
+    ap.add_argument("--rows-from", metavar="FILE", help="confidence: take the reconstructions' features and IoUs "
+                    "from a --dump file instead of reconstructing (the confidences recomputed with the shipped constants)")
+    ap.add_argument("--dump", metavar="FILE", help="confidence: write every row (with the confidence's features) as JSON")
     args = ap.parse_args()
+    if args.fit_from:
+        print_fit(read_rows(args.fit_from), args.fit_from)
+        return
+    if args.seeds is None:   # the fit reproduces the shipped constants on its own seeds; figures are held-out
+        args.seeds = "fit" if args.fit and args.suite == "confidence" else "held-out"
     if args.seeds in SEEDS[args.suite]:
         seeds = list(SEEDS[args.suite][args.seeds])
     else:

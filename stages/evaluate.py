@@ -281,8 +281,24 @@ def match_parts(X, solid):
 
 
 def evaluate_params(x, solid, cells=2_000_000):
-    """Compare parameter vector x (11,), or the union of parts (K, 11), with a truth Solid
-    (itself possibly a union); returns the metrics dict."""
+    """Compare a superquadric, or the union of several parts, with a truth.
+
+    Parameters
+    ----------
+    x : (11,) or (K, 11) float array
+        The recovered superquadric, or its K parts (their union is compared).
+    solid : Solid
+        The truth (``read_truth``; itself possibly a union).
+    cells : int, optional
+        Grid cells of the IoU's stratified sampling (default 2 000 000).
+
+    Returns
+    -------
+    dict
+        ``iou``, ``volume_fraction`` (V_recovered / V_true), ``centre_error`` (and
+        relative to the truth's largest half-extent), ``parameters`` (errors modulo
+        the truth's symmetries, or None; None for several parts, see ``part_matches``).
+    """
     X = as_parts(x)
     iou, _, _ = grid_iou(X, solid, cells)
     v_true = float(solid.volume)

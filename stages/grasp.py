@@ -206,12 +206,6 @@ def gripper_boxes(g, opening, back=0.0):
     ])
 
 
-def box_corners(box):
-    """(8, 3) corners of a [lo, hi] box."""
-    lo, hi = box
-    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-
-
 def clear_of_boxes(boxes, c, Rl, a, e, margin):
     """(M,) bool: the superquadric is clear of every box (separating-axis test, conservative).
 
@@ -251,10 +245,6 @@ def closing_directions(step_deg=22.5):
             v[i], v[j] = math.cos(t), math.sin(t)
             dirs.append(v)
     return np.array(dirs)
-
-
-def _unit(v):
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
 def rotations_from_vectors(w):
@@ -640,13 +630,31 @@ def _score(x, others, g, plane, cand, unc, opt, units_m, down):
 
 
 def plan_grasps(x, gripper, plane=None, quality=None, options=None, units="m"):
-    """Grasps for superquadric ``x`` (11,), or the union of parts (K, 11), with ``gripper`` (in
-    metres), best first.
+    """Grasps for a superquadric, or the union of several parts, best first.
 
-    plane : (4,) ``[nx, ny, nz, d]`` (unit normal, object on the +n side) or None;
-    quality : the superquadric's quality block (confidence, view coverage) or None.
-    Returns a Plan; every length in it is in ``units`` (the superquadric's). With several
-    parts each grasp names the ``part`` it holds, and clears every other part.
+    Parameters
+    ----------
+    x : (11,) or (K, 11) float array
+        The superquadric, or its K parts, in ``units``: then each grasp names the ``part``
+        it holds, and clears every other part.
+    gripper : Gripper
+        In metres (``read_gripper``, ``preset``).
+    plane : (4,) float array, optional
+        ``[nx, ny, nz, d]`` (unit normal, object on the +n side): the table, which no
+        finger may go through.
+    quality : dict, optional
+        The superquadric's quality block (confidence, view coverage): widens the margins.
+    options : GraspOptions, optional
+        Default: the defaults of ``shapesil grasp``.
+    units : str, optional
+        The superquadric's length unit (default "m").
+
+    Returns
+    -------
+    Plan
+        ``grasps`` (dicts with ``world_from_grasp`` (4, 4), ``width``, ``opening``,
+        ``quality`` ...), ``message``, ``uncertainty``, ``candidates``, ``rejected``;
+        every length in ``units``.
     """
     opt = options or GraspOptions()
     t0 = time.perf_counter()

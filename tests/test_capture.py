@@ -173,15 +173,17 @@ def test_usb_camera_on_the_robot(tmp_path):
     import cv2
 
     from stages.robot.capture import PlanOptions, RobotCapture, run_capture
+    from stages.robot.driver import MotionSettings
     from stages.robot.kuka_robot import RobotConfig
+    from stages.robot.netcam import CameraSettings
 
     r = Rig(tmp_path)
     try:
         for i in range(20):
             cv2.imwrite(str(tmp_path / f"f{i:03d}.png"), np.full((120, 160, 3), 5 * i, np.uint8))
         factory = lambda index: cv2.VideoCapture(str(tmp_path / "f%03d.png"), cv2.CAP_IMAGES)  # noqa: E731
-        rc = RobotCapture(RobotConfig(r.sim.server.host, r.sim.server.port, move_timeout_s=3), r.cam_json,
-                          r.he_json, camera_spec="usb:0", plan=PlanOptions(CENTRE, 300.0), settle_s=0,
+        rc = RobotCapture(RobotConfig(r.sim.server.host, r.sim.server.port, motion=MotionSettings(move_timeout_s=3)), r.cam_json,
+                          r.he_json, camera=CameraSettings(spec="usb:0", settle_s=0), plan=PlanOptions(CENTRE, 300.0),
                           camera_factory=factory)
         path = run_capture(r.out, robot=rc)
         doc = json.loads(path.read_text())
@@ -550,7 +552,7 @@ def test_mode_not_allowed(rig):
     (["capture", "--robot", "h", "--from-dir", ".", "-o", "x"], "give either --robot HOST"),
     (["capture", "--robot", "h", "-o", "x"], "needs one camera"),
     (["capture", "--robot", "h", "--camera", "usb:0", "--target", "1,2,3", "-o", "x"], "--target needs --distance"),
-    (["capture", "--robot", "h", "--camera", "usb:0", "--target", "1,2", "-o", "x"], "expected X,Y,Z"),
+    (["capture", "--robot", "h", "--camera", "usb:0", "--target", "1,2", "-o", "x"], "target needs 3 numbers, got 2"),
     (["capture", "--from-dir", ".", "--camera-url", "http://c", "-o", "x"], "apply to --robot captures"),
     (["capture", "--robot", "h", "--camera", "usb:0", "--views", "2", "-o", "x"], "--views"),
 ])
@@ -569,6 +571,7 @@ def test_missing_calibration_is_a_clear_error(rig, tmp_path):
 def test_help_has_an_example():
     res = CliRunner().invoke(cli, ["capture", "--help"])
     assert res.exit_code == 0 and "Examples:" in res.output and "--resume" in res.output
+    assert "CAPTURE_DIR" not in res.output   # no argument has that name: the folder is --output's
 
 
 def test_joint_limits_from_a_urdf(rig, tmp_path):
@@ -658,3 +661,34 @@ def test_target_from_an_overview_image(tmp_path):
             assert np.hypot(*(uv - v.camera.K[:2, 2])) < 6.0
     finally:
         r.stop()
+
+
+def test_print_config_then_config_round_trips_the_option_groups(tmp_path):
+    """capture's settings are declared once, in four groups ([camera], [robot], [workspace], [views]);
+    --print-config writes them and --config reads them back to the same text. The password is never written."""
+    args = ["capture", "--print-config", "--speed", "30", "--poll-interval", "0.02", "--min-height", "120",
+            "--camera-timeout", "3", "--settle", "0.2", "--view-count", "4", "--distance", "0.4",
+            "--camera-password", "secret"]
+    res = CliRunner().invoke(cli, args)
+    assert res.exit_code == 0, res.output
+    text = res.stdout
+    for table, line in (("[camera]", "settle_s = 0.2"), ("[robot]", "speed_percent = 30.0"),
+                        ("[robot]", "poll_interval_s = 0.02"), ("[workspace]", "min_z = 120.0"),
+                        ("[views]", "n_views = 4"), ("[views]", "distance = 0.4")):
+        assert table in text and line in text, line
+    assert "secret" not in text and "camera_password" not in text
+    (tmp_path / "capture.toml").write_text(text)
+    again = CliRunner().invoke(cli, ["capture", "--config", str(tmp_path / "capture.toml"), "--print-config"])
+    assert again.exit_code == 0, again.output
+    assert again.stdout == text
+
+
+@pytest.mark.xfail(strict=True, reason="--config reads TOML arrays back only once shapesil_cli/options.py does "
+                                       "(issue 20); remove this mark then")
+def test_print_config_then_config_round_trips_target_and_shoulder(tmp_path):
+    res = CliRunner().invoke(cli, ["capture", "--print-config", "--target", "0.6,-0.4,0.3", "--shoulder", "0,0,400"])
+    assert res.exit_code == 0 and "target = [0.6, -0.4, 0.3]" in res.stdout and "shoulder = [0.0, 0.0, 400.0]" in res.stdout
+    (tmp_path / "capture.toml").write_text(res.stdout)
+    again = CliRunner().invoke(cli, ["capture", "--config", str(tmp_path / "capture.toml"), "--print-config"])
+    assert again.exit_code == 0, again.output
+    assert again.stdout == res.stdout

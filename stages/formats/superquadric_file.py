@@ -36,10 +36,30 @@ def part_document(x, label=None):
 
 
 def superquadric_document(x, units="m", fit=None, quality=None, extra=None, labels=None):
-    """The ``shapesil.superquadric/2`` document for parts ``x``: (11,) or (K, 11).
+    """The ``shapesil.superquadric/2`` document of one or several superquadric parts.
 
     The top-level ``volume`` is the union's (exact for one part, sampled for several:
     see ``superquadric.union_volume``).
+
+    Parameters
+    ----------
+    x : (11,) or (K, 11) float array
+        ``[a1, a2, a3, e1, e2, phi, theta, psi, px, py, pz]``, or one such row per part.
+    units : str, optional
+        The length unit of ``x`` (default "m").
+    fit : dict, optional
+        How it was made (``fit_info``, the options, the views it came from).
+    quality : dict, optional
+        The quality block (``ReconstructResult.quality``).
+    extra : dict, optional
+        Other top-level keys.
+    labels : list of str, optional
+        A label per part (``parts[k].label``).
+
+    Returns
+    -------
+    dict
+        Ready for ``write_json``; read it back with ``read_superquadric_parts``.
     """
     X = as_parts(x)
     labels = list(labels) if labels is not None else [None] * len(X)
