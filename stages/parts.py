@@ -139,15 +139,9 @@ class VoxelHull:
         return self.origin + np.asarray(idx, float) * self.size
 
 
-def visual_hull(masks, views, points, voxels=48, plane=None, pad=0.08):
-    """The silhouettes' intersection on a grid around the carved cloud ``points`` (N, 3).
-
-    A voxel is occupied when its centre projects inside every silhouette (or outside
-    a view's frame: that view cannot cut it) and lies on the object's side of the plane."""
-    P = np.asarray(points, float)
-    lo, hi = P.min(axis=0), P.max(axis=0)
-    span = hi - lo
-    lo, hi = lo - pad * span.max(), hi + pad * span.max()
+def _occupancy(masks, views, lo, hi, voxels, plane, frame_cuts=False):
+    """The silhouettes' intersection on a grid over the box [lo, hi]: (occupied (nx, ny, nz), origin, size).
+    Outside a view's frame that view cuts nothing, unless ``frame_cuts``."""
     size = float((hi - lo).max() / voxels)
     n = np.maximum(np.ceil((hi - lo) / size).astype(int), 1)
     axes = [lo[i] + size * (np.arange(n[i]) + 0.5) for i in range(3)]
@@ -162,13 +156,34 @@ def visual_hull(masks, views, points, voxels=48, plane=None, pad=0.08):
         H, W = m.shape
         iu, iv = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
         seen = front & (iu >= 0) & (iv >= 0) & (iu < W) & (iv < H)
-        ok = ~seen
+        ok = np.zeros(len(grid), bool) if frame_cuts else ~seen
         ok[seen] = m[iv[seen], iu[seen]]
         inside &= ok & front
     if plane is not None:
         pl = np.asarray(plane, float)
         inside &= grid @ pl[:3] + pl[3] >= 0
-    return VoxelHull(inside.reshape(n), lo + 0.5 * size, size)
+    return inside.reshape(n), lo + 0.5 * size, size
+
+
+def visual_hull(masks, views, points, voxels=48, plane=None, pad=0.08):
+    """The silhouettes' intersection on a grid around the object (voxels along its longest side).
+
+    A voxel is occupied when its centre projects inside every silhouette (or outside a
+    view's frame: that view cannot cut it) and lies on the object's side of the plane.
+    The carved cloud ``points`` (N, 3) only says where to look: a coarse pass over twice
+    its box finds the hull's own extent (a thin part's tip the carve's rays missed too)."""
+    P = np.asarray(points, float)
+    c, half = 0.5 * (P.min(axis=0) + P.max(axis=0)), 0.5 * (P.max(axis=0) - P.min(axis=0))
+    half = np.maximum(half, 0.05 * half.max())
+    occ, origin, size = _occupancy(masks, views, c - 2 * half, c + 2 * half, 32, plane, frame_cuts=True)
+    idx = np.argwhere(occ)
+    if len(idx):
+        lo, hi = origin + (idx.min(axis=0) - 1) * size, origin + (idx.max(axis=0) + 1) * size
+    else:
+        lo, hi = P.min(axis=0), P.max(axis=0)
+    span = (hi - lo).max()
+    occ, origin, size = _occupancy(masks, views, lo - pad * span, hi + pad * span, voxels, plane)
+    return VoxelHull(occ, origin, size)
 
 
 _CORNERS = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])
@@ -525,6 +540,8 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
                 best = (X, ek, bk)
             continue
         if len(X) < len(best[0]) and ek <= best[1] + 0.25 * opt.gain_abs:  # pruned back, agrees as well: simpler
+            best, misses = (X, ek, bk), misses + 1
+        elif len(X) == len(best[0]) and ek < best[1]:  # as many parts as the best, and agreeing better
             best, misses = (X, ek, bk), misses + 1
         elif (len(X) > len(best[0]) and ek <= best[1] * (1 - opt.gain) and best[1] - ek >= opt.gain_abs
               and bk < best[2]):

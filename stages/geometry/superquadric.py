@@ -68,13 +68,14 @@ def to_local(x, points):
 
 def log_inside_outside(q, a, e):
     """log F at (N, 3) local points q for sizes a (3,) and exponents e (2,)."""
-    with np.errstate(divide="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore"):  # a degenerate part (a size 0) is inside nowhere
         lx = np.log(np.abs(q[:, 0]) / a[0])
         ly = np.log(np.abs(q[:, 1]) / a[1])
         lz = np.log(np.abs(q[:, 2]) / a[2])
     e1, e2 = e
-    la = np.logaddexp(2.0 / e2 * lx, 2.0 / e2 * ly)
-    out = np.logaddexp(e2 / e1 * la, 2.0 / e1 * lz)
+    with np.errstate(invalid="ignore"):
+        la = np.logaddexp(2.0 / e2 * lx, 2.0 / e2 * ly)
+        out = np.logaddexp(e2 / e1 * la, 2.0 / e1 * lz)
     return np.where(np.isneginf(out), -1e300, out)  # the centre itself
 
 
