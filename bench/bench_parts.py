@@ -119,7 +119,7 @@ from stages.parts import PartsOptions  # noqa: E402
 from stages.reconstruct import ReconstructOptions, reconstruct_viewset  # noqa: E402
 from stages.sim import parts_suite as ps  # noqa: E402
 
-from seed_lists import parse_seeds  # noqa: E402  (bench/, beside this script)
+from seed_lists import each, parse_seeds  # noqa: E402  (bench/, beside this script)
 
 CELLS = 1_000_000
 CONFIDENT = 0.5        # "confident": the confidence at or above this ...
@@ -265,28 +265,6 @@ def scene_row(seed, family, condition, views, placement, parts, max_parts, peer,
         row["peer_cloud"] = surface_voxels(cap.views, cap.masks, r.carve_info["sphere_centre"],
                                            r.carve_info["sphere_radius"], seed=seed).tolist()
     return row
-
-
-def _call(args):
-    fn, a = args
-    return fn(*a)
-
-
-def each(fn, work, jobs, show):
-    if jobs > 1:
-        import multiprocessing as mp
-
-        with mp.get_context("spawn").Pool(jobs) as pool:
-            for r in pool.imap(_call, [(fn, w) for w in work]):
-                show(r)
-                sys.stdout.flush()
-                yield r
-    else:
-        for w in work:
-            r = fn(*w)
-            show(r)
-            sys.stdout.flush()
-            yield r
 
 
 def key(r):

@@ -54,7 +54,7 @@ from stages.segment import SegmentOptions, cameras_of, segment_images  # noqa: E
 from stages.sim import realistic_suite as rs  # noqa: E402
 
 from confidence_fit import FIT_ROWS, RIDGE, fit_model, load_rows, read_rows, write_rows  # noqa: E402  (bench/, beside this script)
-from seed_lists import parse_seeds  # noqa: E402
+from seed_lists import each, parse_seeds  # noqa: E402
 
 POSE_ERROR_TEXT = {"prior": "0.2 deg / 0.2 %", "half": "0.1 deg / 0.1 % (half the prior)",
                    "twice": "0.4 deg / 0.4 % (twice the prior)",
@@ -104,7 +104,7 @@ def run_accuracy(seeds, args):
           f"{args.views} views, default options")
     print(f"{'seed':>5} {'kind':<13}{'colour':<8}{'IoU':>7}{'shape':>7}{'centre%':>8}{'conf':>6}{'exact':>7}{'ex.sil':>7}"
           f"{'sil min':>8}{'refine ms':>10}  start")
-    rows = list(_each(accuracy_seed, [(s, not args.no_exact, args.views, args.pose_error) for s in seeds], args.jobs, _print_accuracy))
+    rows = list(each(accuracy_seed, [(s, not args.no_exact, args.views, args.pose_error) for s in seeds], args.jobs, _print_accuracy))
     iou = np.array([r["iou"] for r in rows])
     shape = np.array([r["shape_iou"] for r in rows])
     centre = np.array([r["centre_error_relative"] for r in rows])
@@ -171,7 +171,7 @@ def run_confidence(seeds, args):
             _print_confidence(r)
     else:
         work = [(g, s) for g in groups for s in seeds]
-        rows = list(_each(confidence_seed, work, args.jobs, _print_confidence))
+        rows = list(each(confidence_seed, work, args.jobs, _print_confidence))
     if args.dump:
         write_rows(args.dump, rows, seeds)
     main = [r for r in rows if r["group"] not in rs.CONFIDENCE_APART]
@@ -259,7 +259,7 @@ def tabletop_seed(seed):
 def run_tabletop(seeds, args):
     print(f"two views of a 16x6x21 cm box on a table, 0.55 m away, axes 23 deg apart, realistic renders, "
           f"poses off by 0.2 deg / 0.2 %, support plane given; {args.seeds} seeds")
-    rows = list(_each(tabletop_seed, [(s,) for s in seeds], args.jobs,
+    rows = list(each(tabletop_seed, [(s,) for s in seeds], args.jobs,
                       lambda r: print(f"{r['seed']:5d}  half-extent errors {', '.join(f'{100 * e:.1f}%' for e in r['size_error'])}"
                                       f"  IoU {r['iou']:.3f}  confidence {r['confidence']:.2f}  warned {r['warned']}"
                                       f"  {r['time']:.1f} s")))
@@ -269,28 +269,6 @@ def run_tabletop(seeds, args):
 
 
 # --- shared -------------------------------------------------------------------------------------------
-
-def _call(args):
-    fn, a = args
-    return fn(*a)
-
-
-def _each(fn, work, jobs, show):
-    if jobs > 1:
-        import multiprocessing as mp
-
-        with mp.get_context("spawn").Pool(jobs) as pool:
-            for r in pool.imap(_call, [(fn, w) for w in work]):
-                show(r)
-                sys.stdout.flush()
-                yield r
-    else:
-        for w in work:
-            r = fn(*w)
-            show(r)
-            sys.stdout.flush()
-            yield r
-
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
