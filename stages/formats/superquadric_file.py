@@ -94,12 +94,19 @@ MIGRATIONS.setdefault("superquadric", {})[1] = _migrate_v1
 
 
 def read_superquadric_parts(path):
-    """Read a superquadric.json (version 1 or 2).
+    """Read a superquadric.json (version 1 or 2): every part.
+
+    Parameters
+    ----------
+    path : str or Path
 
     Returns
     -------
-    parts : (K, 11) float64, the parameter vectors of the K parts (K >= 1)
-    doc : dict, the document (migrated to the current version)
+    parts : (K, 11) float array
+        The parameter vectors of the K parts (K >= 1), in the file's order.
+    doc : dict
+        The validated document, migrated to the current version (``units``, ``volume``,
+        ``parts``, ``fit``, ``quality`` ...).
     """
     doc = read_json(path, "superquadric")
     X = np.array([sq.params_to_vector(p["params"], f"{path}: parts[{k}]") for k, p in enumerate(doc["parts"])])
@@ -107,9 +114,20 @@ def read_superquadric_parts(path):
 
 
 def read_superquadric(path):
-    """Read a one-part superquadric.json: returns ((11,) parameter vector, document).
+    """Read a one-part superquadric.json.
 
-    A file with several parts is an error naming the count; read those with
+    Parameters
+    ----------
+    path : str or Path
+
+    Returns
+    -------
+    x : (11,) float array
+        The parameter vector.
+    doc : dict
+        The validated document (``units``, ``volume``, ``fit``, ``quality`` ...).
+
+    A file with several parts is a ShapesilError naming the count; read those with
     ``read_superquadric_parts``.
     """
     X, doc = read_superquadric_parts(path)
