@@ -683,8 +683,6 @@ def test_print_config_then_config_round_trips_the_option_groups(tmp_path):
     assert again.stdout == text
 
 
-@pytest.mark.xfail(strict=True, reason="--config reads TOML arrays back only once shapesil_cli/options.py does "
-                                       "(issue 20); remove this mark then")
 def test_print_config_then_config_round_trips_target_and_shoulder(tmp_path):
     res = CliRunner().invoke(cli, ["capture", "--print-config", "--target", "0.6,-0.4,0.3", "--shoulder", "0,0,400"])
     assert res.exit_code == 0 and "target = [0.6, -0.4, 0.3]" in res.stdout and "shoulder = [0.0, 0.0, 400.0]" in res.stdout

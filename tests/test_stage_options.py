@@ -236,7 +236,7 @@ def _non_default_value(p):
         vals = [lo + (hi - lo) * (0.25 + 0.125 * i) for i in range(stage.spec.count or 2)]
         return ",".join(repr(v) for v in vals)
     if stage is not None and stage.spec.kind == "str" and not stage.spec.choices:
-        return "text-value"
+        return STR_VALUES.get(stage.name, "text-value")
     return "some/path.json"
 
 
@@ -307,11 +307,12 @@ def _required_arguments(cmd):
     return [f"arg{i}" for i, p in enumerate(cmd.params) if isinstance(p, click.Argument) and p.required]
 
 
-# capture's and calibrate's own options (--target, --board, ...) are being rebuilt on the options model
-MOVING = {"capture": pytest.mark.xfail(strict=False, reason="capture options are being moved onto the options "
-                                                            "model (issue 21)"),
-          "calibrate": pytest.mark.xfail(strict=False, reason="calibrate options are being moved onto the options "
-                                                              "model (issue 21)")}
+# free-text options whose text has a grammar: a non-default value they accept
+STR_VALUES = {"parts": "3"}
+
+# calibrate's own options (--board, ...) are not on the options model yet (issue 21)
+MOVING = {"calibrate": pytest.mark.xfail(strict=False, reason="calibrate options are not on the options model yet "
+                                                              "(issue 21)")}
 
 
 @pytest.mark.parametrize("path", [pytest.param(p, marks=MOVING[p[0]]) if p[0] in MOVING else p
