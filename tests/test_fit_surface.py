@@ -300,7 +300,7 @@ def test_viewpoint_and_support_plane_flags(tmp_path):
 
 @pytest.mark.parametrize("args, message", [
     (["--viewpoint", "1,2"], "expected X,Y,Z"),
-    (["--viewpoint", "1,2,nan"], "three finite numbers"),
+    (["--viewpoint", "1,2,nan"], "(3 finite numbers)"),
     (["--support-plane", "0,0,0,1"], "must not be zero"),
     (["--cloud", "mesh"], "'mesh' is not one of"),
 ])

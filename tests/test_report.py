@@ -422,7 +422,7 @@ def test_bad_input_exit_1_and_nothing_left(perfect, tmp_path):
     shutil.copytree(root / "capture", cap2)
     cv2.imwrite(str(cap2 / "silhouettes" / "view_01.png"), np.zeros((10, 10), np.uint8))
     res = runner.invoke(cli, ["report", str(run), "--views", str(cap2 / "views.json"), "-o", str(out)])
-    assert res.exit_code == 1 and "view_01.png: image is 10x10 but view 'view_01'" in res.stderr
+    assert res.exit_code == 1 and "view_01.png: image is 10x10 but the camera of view 'view_01' is 320x240" in res.stderr
     assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".out")]
     res = runner.invoke(cli, ["report", str(run), "-o", str(run)])
     assert res.exit_code == 1 and "holds an input of this command" in res.stderr
@@ -434,7 +434,8 @@ def test_refuses_to_overwrite(perfect, tmp_path):
     out.mkdir()
     (out / "keep.txt").write_text("mine")
     res = CliRunner().invoke(cli, ["report", str(run), "-o", str(out)])
-    assert res.exit_code == 1 and "already exists and is not empty (use --overwrite" in res.stderr
+    # no hint to --overwrite, which would be refused too: a hint never leads to a dead end
+    assert res.exit_code == 1 and "holds files shapesil did not write (keep.txt); choose a new or empty folder" in res.stderr
     assert (out / "keep.txt").read_text() == "mine"
     res = CliRunner().invoke(cli, ["report", str(run), "-o", str(out), "--overwrite", "-q"])
     assert res.exit_code == 1 and "holds files shapesil did not write" in res.stderr  # a folder of someone's files
