@@ -247,32 +247,8 @@ def urdf_document(x_m, mass, mesh_filename, name="object", frame="world", source
         rpy = urdf_rpy(sq.rotation(x_m))
     else:
         xyz, rpy = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
-    link = re.sub(r"[^A-Za-z0-9_]+", "_", name) or "object"
-    geom = f'<geometry><mesh filename="{_xml_attr(mesh_filename)}"/></geometry>'
     note = f"shapesil export{' of ' + Path(source).name if source else ''}: metres, kilograms; link frame = {frame} frame"
-    comment = "  <!-- " + xml_comment_text(_xml_attr(note)) + " -->\n"
-    return (
-        '<?xml version="1.0"?>\n'
-        f'<robot name="{_xml_attr(link)}">\n'
-        + comment +
-        f'  <link name="{_xml_attr(link)}">\n'
-        "    <inertial>\n"
-        f'      <origin xyz="{" ".join(_num(v) for v in xyz)}" rpy="{" ".join(_num(v) for v in rpy)}"/>\n'
-        f'      <mass value="{_num(mass)}"/>\n'
-        f'      <inertia ixx="{_num(I[0, 0])}" ixy="0" ixz="0" iyy="{_num(I[1, 1])}" iyz="0" izz="{_num(I[2, 2])}"/>\n'
-        "    </inertial>\n"
-        "    <visual>\n"
-        '      <origin xyz="0 0 0" rpy="0 0 0"/>\n'
-        f"      {geom}\n"
-        f'      <material name="{_xml_attr(link)}_material"><color rgba="{" ".join(_num(c) for c in color)}"/></material>\n'
-        "    </visual>\n"
-        "    <collision>\n"
-        '      <origin xyz="0 0 0" rpy="0 0 0"/>\n'
-        f"      {geom}\n"
-        "    </collision>\n"
-        "  </link>\n"
-        "</robot>\n"
-    )
+    return _urdf_text(name, note, xyz, rpy, mass, np.diag(I), mesh_filename, [(None, mesh_filename)], color)
 
 
 def urdf_parts_document(X_m, mass, visual_filename, collision_filenames, name="object", frame="world",
@@ -290,12 +266,20 @@ def urdf_parts_document(X_m, mass, visual_filename, collision_filenames, name="o
     note = (f"shapesil export{' of ' + Path(source).name if source else ''}: metres, kilograms; link frame = "
             f"{frame} frame; the union of {len(X_m)} superquadric parts: visual = the union's mesh, "
             "collision = one mesh per part")
+    return _urdf_text(name, note, xyz, rpy, mass, moments, visual_filename,
+                      [(f"{link}_part{k}", f) for k, f in enumerate(collision_filenames)], color)
+
+
+def _urdf_text(name, note, xyz, rpy, mass, moments, visual_filename, collisions, color):
+    """A one-link URDF: its inertia diagonal ``moments`` at (xyz, rpy), one visual mesh, the
+    collision meshes ``collisions`` [(name or None, filename)], and the export's note."""
+    link = re.sub(r"[^A-Za-z0-9_]+", "_", name) or "object"
     comment = "  <!-- " + xml_comment_text(_xml_attr(note)) + " -->\n"
-    collisions = "".join(
-        f'    <collision name="{_xml_attr(link)}_part{k}">\n'
-        '      <origin xyz="0 0 0" rpy="0 0 0"/>\n'
+    blocks = "".join(
+        (f'    <collision name="{_xml_attr(n)}">\n' if n else "    <collision>\n")
+        + '      <origin xyz="0 0 0" rpy="0 0 0"/>\n'
         f'      <geometry><mesh filename="{_xml_attr(f)}"/></geometry>\n'
-        "    </collision>\n" for k, f in enumerate(collision_filenames))
+        "    </collision>\n" for n, f in collisions)
     return (
         '<?xml version="1.0"?>\n'
         f'<robot name="{_xml_attr(link)}">\n'
@@ -312,7 +296,7 @@ def urdf_parts_document(X_m, mass, visual_filename, collision_filenames, name="o
         f'      <geometry><mesh filename="{_xml_attr(visual_filename)}"/></geometry>\n'
         f'      <material name="{_xml_attr(link)}_material"><color rgba="{" ".join(_num(v) for v in color)}"/></material>\n'
         "    </visual>\n"
-        + collisions +
+        + blocks +
         "  </link>\n"
         "</robot>\n"
     )
