@@ -26,6 +26,7 @@ from stages.formats.superquadric_file import superquadric_document
 from stages.formats.viewset import read_views
 from stages.geometry import superquadric as sq
 from stages.sim.simulate import orthogonal_views, scene_from_dict, simulate_capture
+from silhouette_fields import boundary_field, sample
 
 PROJECT = Path(__file__).resolve().parents[1]
 W, H = 320, 240
@@ -71,24 +72,6 @@ def read_png(path):
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     assert img is not None, path
     return img
-
-
-def boundary_field(sil):
-    """|signed distance| (pixels) of every pixel centre to the silhouette's boundary."""
-    s = sil.astype(np.uint8)
-    d_out = cv2.distanceTransform(s, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    d_in = cv2.distanceTransform(1 - s, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    return np.where(s > 0, d_out - 0.5, d_in - 0.5)
-
-
-def sample(field, pts):
-    """Bilinear samples of ``field`` at (N, 2) image points."""
-    h, w = field.shape
-    x0 = np.clip(np.floor(pts[:, 0]).astype(int), 0, w - 2)
-    y0 = np.clip(np.floor(pts[:, 1]).astype(int), 0, h - 2)
-    fx, fy = pts[:, 0] - x0, pts[:, 1] - y0
-    return (field[y0, x0] * (1 - fx) * (1 - fy) + field[y0, x0 + 1] * fx * (1 - fy)
-            + field[y0 + 1, x0] * (1 - fx) * fy + field[y0 + 1, x0 + 1] * fx * fy)
 
 
 def drawn_pixels(png, window, colour):

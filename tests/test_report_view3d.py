@@ -27,6 +27,7 @@ from stages.formats.viewset import read_views
 from stages.geometry import superquadric as sq
 from stages.geometry.poses import apply, invert
 from stages.sim.simulate import orthogonal_views, scene_from_dict, simulate_capture
+from silhouette_fields import boundary_field, sample
 
 PROJECT = Path(__file__).resolve().parents[1]
 X_TRUE = np.array([0.3, 0.2, 0.4, 0.5, 0.7, 0.4, 1.1, -0.6, 0.05, -0.02, 0.03])
@@ -45,24 +46,6 @@ def capture(tmp_path_factory):
            "camera": {"width": 320, "height": 240, "fov_deg": 50, "dist": [-0.12, 0.03, 0.001, -0.001, 0.0]},
            "views": orthogonal_views(2.5, focus=(0.05, 0, 0))}
     return simulate_capture(scene_from_dict(doc), root / "capture")
-
-
-def boundary_field(sil):
-    """|signed distance| (pixels) of every pixel centre to the silhouette's boundary."""
-    s = sil.astype(np.uint8)
-    d_out = cv2.distanceTransform(s, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    d_in = cv2.distanceTransform(1 - s, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    return np.where(s > 0, d_out - 0.5, d_in - 0.5)
-
-
-def sample(field, pts):
-    """Bilinear samples of ``field`` at (N, 2) image points."""
-    h, w = field.shape
-    x0 = np.clip(np.floor(pts[:, 0]).astype(int), 0, w - 2)
-    y0 = np.clip(np.floor(pts[:, 1]).astype(int), 0, h - 2)
-    fx, fy = pts[:, 0] - x0, pts[:, 1] - y0
-    return (field[y0, x0] * (1 - fx) * (1 - fy) + field[y0, x0 + 1] * fx * (1 - fy)
-            + field[y0 + 1, x0] * (1 - fx) * fy + field[y0 + 1, x0 + 1] * fx * fy)
 
 
 def test_quantised_points_come_back_within_half_a_step():
