@@ -181,6 +181,15 @@ def union_mesh(X, resolution=DEFAULT_RESOLUTION, frame_from_world=None, scale=1.
     return trimesh.boolean.union(parts, engine="manifold")
 
 
+def _write_mesh(mesh, ext, out_path, summary):
+    """Write ``mesh`` (marked as shapesil's) to ``out_path`` atomically; returns the summary with its file."""
+    data = _mesh_bytes(mesh, ext)
+    with atomic_path(out_path) as tmp:
+        tmp.write_bytes(data)
+    summary["files"] = [str(out_path)]
+    return summary
+
+
 def _mesh_bytes(mesh, ext):
     """The mesh file's bytes, each marked as shapesil's (``MESH_MARK``: a PLY comment, the STL header,
     an OBJ comment, the glTF generator), so that ``--overwrite`` knows the file is an export's."""
@@ -377,11 +386,7 @@ def run_export(superquadric_path, out_path, resolution=DEFAULT_RESOLUTION, frame
     }
     summary["mesh_volume_error"] = summary["mesh_volume"] / summary["volume"] - 1.0
     if ext in MESH_FORMATS:
-        data = _mesh_bytes(mesh, ext)
-        with atomic_path(out_path) as tmp:
-            tmp.write_bytes(data)
-        summary["files"] = [str(out_path)]
-        return summary
+        return _write_mesh(mesh, ext, out_path, summary)
 
     m, rho = resolve_mass(sq.volume_of(y), mass, density, str(out_path))
     mesh_path = targets[1]
@@ -421,11 +426,7 @@ def _export_parts(X, superquadric_path, out_path, ext, targets, resolution, fram
     if frame == "object":
         summary["object_frame"] = f"parts[{k0}] (the largest part)"
     if ext in MESH_FORMATS:
-        data = _mesh_bytes(mesh, ext)
-        with atomic_path(out_path) as tmp:
-            tmp.write_bytes(data)
-        summary["files"] = [str(out_path)]
-        return summary
+        return _write_mesh(mesh, ext, out_path, summary)
 
     m, rho = resolve_mass(vol, mass, density, str(out_path))
     mesh_path, part_paths = targets[1], targets[2:]
