@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import logging
 import math
+import warnings
 import time
 from dataclasses import asdict, dataclass
 
@@ -386,9 +387,13 @@ def refine_union(X0, silhouettes, options=None, refine_options=None, plane=None)
     model = UnionResiduals(silhouettes, centre, scale, R0s, plane=plane)
     loss = robust_loss(getattr(refine_options, "loss", "soft_l1"), model.n_data)
     f_scale = float(getattr(refine_options, "loss_scale", 1.0))
-    r0 = model(th0)
-    sol = least_squares(lambda t: model(t), th0, jac=lambda t: model(t, jac=True)[1], bounds=(lo, hi),
-                        loss=loss, f_scale=f_scale, max_nfev=opt.evaluations)  # x_scale="jac" stalled (xtol) on sharp parts
+    # wild probes reach behind a camera (support() marks them NaN) and overflow on the way; the residuals
+    # are clipped finite, as in refine.refine, and nothing of that reaches the user's stderr
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        r0 = model(th0)
+        sol = least_squares(lambda t: model(t), th0, jac=lambda t: model(t, jac=True)[1], bounds=(lo, hi),
+                            loss=loss, f_scale=f_scale, max_nfev=opt.evaluations)  # x_scale="jac" stalled (xtol) on sharp parts
     th = sol.x.reshape(K, 11)
     X = []
     for j in range(K):
