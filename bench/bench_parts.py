@@ -114,11 +114,16 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
+from stages.formats.gripper_file import preset  # noqa: E402
 from stages.geometry import superquadric as sq  # noqa: E402
+from stages.grasp import GraspOptions, plan_grasps  # noqa: E402
+from stages.confidence import logit_from  # noqa: E402
 from stages.parts import PartsOptions  # noqa: E402
 from stages.reconstruct import ReconstructOptions, reconstruct_viewset  # noqa: E402
 from stages.sim import parts_suite as ps  # noqa: E402
+from stages.sim.grasp_judge import judge_record, true_object  # noqa: E402
 
+import confidence_fit  # noqa: E402  (bench/, beside this script)
 from seed_lists import each, parse_seeds  # noqa: E402  (bench/, beside this script)
 
 CELLS = 1_000_000
@@ -259,12 +264,28 @@ def scene_row(seed, family, condition, views, placement, parts, max_parts, peer,
     dt, dc = time.perf_counter() - t0, time.process_time() - c0
     X = parts_of(r)
     row.update(found_parts=int(len(X)), confidence=float(r.quality["confidence"]), t_reconstruct=dt,
-               cpu_reconstruct=dc, parts=X.tolist())
+               cpu_reconstruct=dc, parts=X.tolist(), features=r.quality["features"],
+               logit=float(logit_from(r.quality["features"])))
     row.update(score(X, cap.scene.solid, cells))
+    row.update(grasp_top1(X, r.quality, cap, seed))
     if peer:
         row["peer_cloud"] = surface_voxels(cap.views, cap.masks, r.carve_info["sphere_centre"],
                                            r.carve_info["sphere_radius"], seed=seed).tolist()
     return row
+
+
+def grasp_top1(X, quality, cap, seed):
+    """The planner's best grasp on the reconstructed parts, judged on the TRUE union
+    (stages.sim.grasp_judge: its mesh and surface samples, never a superquadric), with
+    the built-in gripper and, on a table, the table as the obstacle."""
+    plane = None if cap.support_plane is None else np.asarray(cap.support_plane, float)
+    plan = plan_grasps(X, preset(), plane, quality, GraspOptions(top=1))
+    if not plan.grasps:
+        return {"grasp_ok": False, "grasp_robust": False, "grasp_part": None, "grasp_planned": False}
+    obj = true_object(cap.scene.solid, plane)
+    j = judge_record(obj, preset(), plan.grasps[0], np.random.default_rng(seed))
+    return {"grasp_ok": bool(j["ok"]), "grasp_robust": bool(j["robust"]), "grasp_planned": True,
+            "grasp_part": plan.grasps[0].get("part")}
 
 
 def key(r):
@@ -304,7 +325,7 @@ def condition_name(c, v, p):
 
 def table(rows, peer):
     head = ("| condition | scenes | union IoU mean | min | shape IoU mean | min | parts found (mean) | exact | over | under "
-            "| time median s | p90 s | CPU median s | confident wrong |" + (" peer IoU mean | min | peer parts (mean) |" if peer else ""))
+            "| time median s | p90 s | CPU median s | confident wrong | grasp top-1 ok | robust |" + (" peer IoU mean | min | peer parts (mean) |" if peer else ""))
     print(head)
     print("|" + " --- |" * (head.count("|") - 1))
     groups = {}
@@ -328,7 +349,9 @@ def summary_row(name, g, peer):
     out = (f"| {name} | {len(g)} | {iou.mean():.3f} | {iou.min():.3f} | {shape.mean():.3f} | {shape.min():.3f} "
            f"| {found.mean():.2f} (true {true.mean():.2f}) | {100 * np.mean(found == true):.0f} % "
            f"| {100 * np.mean(found > true):.0f} % | {100 * np.mean(found < true):.0f} % "
-           f"| {np.median(t):.2f} | {np.percentile(t, 90):.2f} | {np.median(cpu):.2f} | {wrong} of {len(g)} |")
+           f"| {np.median(t):.2f} | {np.percentile(t, 90):.2f} | {np.median(cpu):.2f} | {wrong} of {len(g)} "
+           f"| {100 * np.mean([r.get('grasp_ok', False) for r in g]):.0f} % "
+           f"| {100 * np.mean([r.get('grasp_robust', False) for r in g]):.0f} % |")
     if peer:
         pi = np.array([r.get("peer_iou", np.nan) for r in g])
         pk = np.array([r.get("peer_parts", np.nan) for r in g])
@@ -337,7 +360,8 @@ def summary_row(name, g, peer):
 
 
 def family_table(rows, peer):
-    head = "| family | true parts | scenes | union IoU mean | min | shape IoU mean | parts found (mean) | exact |" + (
+    head = ("| family | true parts | scenes | union IoU mean | min | shape IoU mean | parts found (mean) | exact "
+            "| grasp top-1 ok |") + (
         " peer IoU mean |" if peer else "")
     print(head)
     print("|" + " --- |" * (head.count("|") - 1))
@@ -350,7 +374,8 @@ def family_table(rows, peer):
         true = np.array([r["true_parts"] for r in g])
         tp = f"{true.min()}" if true.min() == true.max() else f"{true.min()}-{true.max()}"
         line = (f"| {fam} | {tp} | {len(g)} | {iou.mean():.3f} | {iou.min():.3f} | "
-                f"{np.mean([r['shape_iou'] for r in g]):.3f} | {found.mean():.2f} | {100 * np.mean(found == true):.0f} % |")
+                f"{np.mean([r['shape_iou'] for r in g]):.3f} | {found.mean():.2f} | {100 * np.mean(found == true):.0f} % "
+                f"| {100 * np.mean([r.get('grasp_ok', False) for r in g]):.0f} % |")
         if peer:
             line += f" {np.mean([r.get('peer_iou', np.nan) for r in g]):.3f} |"
         print(line)
@@ -487,7 +512,18 @@ def main():
     ap.add_argument("--peer-path", type=Path, default=None, help="a checkout of EMS-superquadric_fitting")
     ap.add_argument("--peer-python", default=sys.executable,
                     help="the interpreter for the peer (numpy, scipy, numba, scikit-learn); default: this one")
+    ap.add_argument("--fit-confidence", action="store_true",
+                    help="fit the several-part confidence constants (MULTI_A, MULTI_B) on this run's rows of several "
+                         "parts and keep the rows in bench/confidence_parts_rows.json (tuning seeds only)")
+    ap.add_argument("--fit-from", metavar="ROWS", type=Path, default=None,
+                    help="print the several-part constants fitted on a kept rows file and stop")
     args = ap.parse_args()
+    if args.fit_from is not None:
+        rows = confidence_fit.load_rows(args.fit_from)
+        print("MULTI_A, MULTI_B = %s, %s" % confidence_fit.fit_parts_model(rows), f"(from {len(rows)} rows)")
+        return
+    if args.fit_confidence and args.seeds != "tuning":
+        ap.error("--fit-confidence fits on the tuning seeds only (--seeds tuning): the held-out ones stay unfitted")
     if args.peer_path is not None and not (args.peer_path / "Python" / "tests" / "multiquadric_test.py").is_file():
         ap.error(f"--peer-path {args.peer_path}: no Python/tests/multiquadric_test.py there (a checkout of "
                  "EMS-superquadric_fitting is expected)")
@@ -504,6 +540,11 @@ def main():
         rows = run_parts(args, seeds[: args.limit])
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
+    if args.fit_confidence:
+        confidence_fit.write_parts_rows(confidence_fit.PARTS_ROWS, rows, seeds[: args.limit])
+        kept = confidence_fit.load_rows(confidence_fit.PARTS_ROWS)
+        print("\nMULTI_A, MULTI_B = %s, %s" % confidence_fit.fit_parts_model(kept),
+              f"(from {len(kept)} rows of several parts; rows in {confidence_fit.PARTS_ROWS.name})")
 
 
 if __name__ == "__main__":

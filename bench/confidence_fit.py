@@ -76,3 +76,42 @@ def load_rows(path):
 def read_rows(path=FIT_ROWS):
     """The rows of a fit file, without the groups checked apart (never fitted on)."""
     return [r for r in load_rows(path) if r["group"] not in APART]
+
+
+# --- several parts (issue 19) ------------------------------------------------------------------------
+# A result of several parts keeps the one-part model's inputs (the union's views' agreement, the camera
+# corrections, the number of views) but not its calibration: the union is scored on the same features by a
+# second logistic fit on the one-part model's z (Platt scaling: two constants, MULTI_A + MULTI_B z), fitted
+# on the multi-part suite's tuning seeds (bench_parts.py --seeds tuning --json ROWS, the rows of several
+# parts kept in confidence_parts_rows.json) so that its figures on the held-out seeds are not fitted on.
+
+PARTS_ROWS = Path(__file__).with_name("confidence_parts_rows.json")
+
+
+def fit_parts_model(rows, ridge=RIDGE):
+    """(MULTI_A, MULTI_B) rounded to ``DIGITS``: the logistic fit of "union IoU >= 0.9" on the one-part
+    model's logit ``z`` (rows: dicts with ``iou`` and ``logit``), ridge on the standardised slope."""
+    from scipy.optimize import minimize
+
+    z = np.array([r["logit"] for r in rows], float)
+    t = np.array([r["iou"] >= 0.9 for r in rows], float)
+    mu, sd = z.mean(), z.std() + 1e-9
+    Z = (z - mu) / sd
+
+    def nll(b):
+        u = b[0] + b[1] * Z
+        return float(np.sum(t * np.logaddexp(0, -u) + (1 - t) * np.logaddexp(0, u)) + ridge * b[1] ** 2)
+
+    def grad(b):
+        p = 1 / (1 + np.exp(-(b[0] + b[1] * Z)))
+        return np.array([np.sum(p - t), Z @ (p - t) + 2 * ridge * b[1]])
+
+    b = minimize(nll, np.zeros(2), jac=grad, method="BFGS", options={"gtol": 1e-10, "maxiter": 1000}).x
+    return round(float(b[0] - b[1] * mu / sd), DIGITS), round(float(b[1] / sd), DIGITS)
+
+
+def write_parts_rows(path, rows, seeds):
+    """The several-part rows (seed, family, condition, views, placement, found_parts, iou, features, logit)."""
+    keys = ("seed", "family", "condition", "views", "placement", "found_parts", "iou", "features", "logit")
+    keep = [{k: r[k] for k in keys} for r in rows if r.get("found_parts", 0) > 1 and "features" in r]
+    Path(path).write_text(json.dumps({"seeds": list(seeds), "ridge": RIDGE, "rows": keep}, indent=1) + "\n")

@@ -125,12 +125,17 @@ def camera_ratio(refine_info):
     return float(max(ratios)) if ratios else 0.0
 
 
+def logit_from(features):
+    """z of the one-part logistic model (see the module docstring) on ``features``."""
+    return (B0 + B_RECALL * math.log(1.0 - features["worst_recall"] + 1e-3)
+            + B_SECOND * math.log(1.0 - features["second_worst_view_iou"] + 1e-3)
+            + B_CAMERAS * math.log(features["camera_correction_ratio"] + 0.1)
+            + B_TWO * float(features["views"] == 2))
+
+
 def confidence_from(features):
     """The model (see the module docstring) on ``features`` as ``quality_block`` records them."""
-    z = (B0 + B_RECALL * math.log(1.0 - features["worst_recall"] + 1e-3)
-         + B_SECOND * math.log(1.0 - features["second_worst_view_iou"] + 1e-3)
-         + B_CAMERAS * math.log(features["camera_correction_ratio"] + 0.1)
-         + B_TWO * float(features["views"] == 2))
+    z = logit_from(features)
     p = 1.0 / (1.0 + math.exp(-max(min(z, 50.0), -50.0)))
     if features["view_coverage"] < NARROW_BELOW:
         p *= 0.5
