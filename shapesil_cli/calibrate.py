@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import click
 
+from stages.calibrate import BoardOptions, HandeyeOptions, IntrinsicsOptions
+
 from .options import (
     ShapesilCommand,
     default_jobs,
@@ -14,90 +16,20 @@ from .options import (
     progress_printer,
 )
 
-_METHODS = ("auto", "tsai", "park", "horaud", "andreff", "daniilidis")
-_REFINE = ("auto", "none", "pose", "camera")
-_UNITS = ("m", "mm")
 
-
-class _BoardSize(click.ParamType):
-    name = "COLSxROWS"
-
-    def convert(self, value, param, ctx):
-        from stages.calibrate import parse_board_size
-        from stages.errors import ShapesilError
-
-        if isinstance(value, tuple):
-            return value
-        try:
-            return parse_board_size(value)
-        except ShapesilError as exc:
-            self.fail(str(exc), param, ctx)
-
-
-class _Length(click.ParamType):
-    name = "LENGTH"
-
-    def convert(self, value, param, ctx):
-        from stages.calibrate import parse_length
-        from stages.errors import ShapesilError
-
-        if isinstance(value, float):
-            return value
-        try:
-            return parse_length(value)
-        except ShapesilError as exc:
-            self.fail(str(exc), param, ctx)
-
-
-def _board_options(required):
-    def deco(f):
-        for opt in reversed([
-            click.option("--board", "board_size", type=_BoardSize(), required=required,
-                         help="Inner corners per row x rows of inner corners, e.g. 9x6 (also for ChArUco)."
-                         + ("" if required else " Default: the board recorded in --camera.")),
-            click.option("--square", type=_Length(), required=required,
-                         help="Side of one square, with a unit: 20mm, 2cm, 0.02m."
-                         + ("" if required else " Default: from --camera.")),
-            click.option("--charuco", is_flag=True, help="The board is a ChArUco board (needs --marker)."),
-            click.option("--marker", type=_Length(), help="ChArUco marker side, with a unit, e.g. 15mm."),
-            click.option("--dictionary", default="DICT_6X6_250", show_default=True,
-                         help="ChArUco ArUco dictionary (an OpenCV DICT_* name)."),
-            click.option("--legacy-charuco", is_flag=True,
-                         help="ChArUco board in OpenCV's pre-4.6 layout (boards with an even number of rows)."),
-        ]):
-            f = opt(f)
-        return f
-
-    return deco
-
-
-def _make_board(board_size, square, charuco, marker, dictionary, legacy):
-    """A Board from the options, or None if neither --board nor --square was given."""
-    from stages.calibrate import Board, aruco_dictionaries
+def _board(board_options, required):
+    """The Board of the --board options (checked by BoardOptions.check_given), or None; ``required``:
+    a missing --board / --square is a usage error."""
+    if required and board_options.board_size is None:
+        raise click.MissingParameter(param_hint="'--board'", param_type="option")
+    if required and board_options.square is None:
+        raise click.MissingParameter(param_hint="'--square'", param_type="option")
     from stages.errors import ShapesilError
 
-    if board_size is None and square is None:
-        if charuco or marker is not None:
-            raise click.BadParameter("--charuco and --marker need --board and --square", param_hint="--board")
-        return None
-    if board_size is None or square is None:
-        missing = "--board" if board_size is None else "--square"
-        raise click.BadParameter(f"give both --board and --square ({missing} is missing)", param_hint=missing)
-    if marker is not None and not charuco:
-        raise click.BadParameter("--marker is only for ChArUco boards (add --charuco)", param_hint="--marker")
-    if charuco:
-        if marker is None:
-            raise click.BadParameter("a ChArUco board needs --marker (the marker side, e.g. 15mm)", param_hint="--marker")
-        if marker >= square:
-            raise click.BadParameter("the marker must be smaller than the square", param_hint="--marker")
-        if dictionary not in aruco_dictionaries():
-            raise click.BadParameter(f"unknown dictionary {dictionary!r}; e.g. DICT_4X4_50, DICT_5X5_100, DICT_6X6_250",
-                                     param_hint="--dictionary")
     try:
-        return Board(board_size[0], board_size[1], square, "charuco" if charuco else "chessboard",
-                     marker if charuco else None, dictionary, legacy)
-    except ShapesilError as exc:
-        raise click.BadParameter(str(exc), param_hint="--board") from None
+        return board_options.board()
+    except ShapesilError as exc:  # what check_given leaves to the run: half a board
+        raise click.BadParameter(str(exc), param_hint=f"'--{getattr(exc, 'field', 'board').replace('_size', '')}'")
 
 
 @click.group(name="calibrate")
@@ -111,20 +43,13 @@ def calibrate():
     """
 
 
-@calibrate.command(name="intrinsics", cls=ShapesilCommand, short_help="Camera K and distortion from board images.")
+@calibrate.command(name="intrinsics", cls=ShapesilCommand, stages=(BoardOptions, IntrinsicsOptions),
+                   short_help="Camera K and distortion from board images.")
 @click.argument("images", nargs=-1, required=True, type=click.Path())
-@_board_options(required=True)
-@click.option("--dist-model", type=click.Choice(["full", "no-k3", "radial", "none"]), default="full", show_default=True,
-              help="Distortion to fit: full = k1 k2 p1 p2 k3; no-k3; radial = k1 k2; none.")
-@click.option("--min-images", type=click.IntRange(3), default=5, show_default=True,
-              help="Fewest usable images to calibrate from.")
-@click.option("--max-view-error", type=click.FloatRange(0, min_open=True), default=None,
-              help="Reject images whose reprojection error is above this (px). Default: 3x the median, at least 1 px.")
 @jobs_option("Images searched for the board in parallel")
 @output_option("Camera file to write (shapesil.camera/1).")
 @overwrite_option
-def intrinsics(images, board_size, square, charuco, marker, dictionary, legacy_charuco, dist_model, min_images,
-               max_view_error, jobs, output, overwrite):
+def intrinsics(images, jobs, output, overwrite, board_options, intrinsics_options):
     """Calibrate K and distortion from IMAGES of a chessboard or ChArUco board.
 
     IMAGES are files or folders (all images in a folder, sorted by name).
@@ -140,10 +65,11 @@ def intrinsics(images, board_size, square, charuco, marker, dictionary, legacy_c
     """
     from stages.calibrate import expand_images, run_calibrate_intrinsics
 
-    board = _make_board(board_size, square, charuco, marker, dictionary, legacy_charuco)
-    doc = run_calibrate_intrinsics(expand_images(images), output, board, dist_model=dist_model, min_images=min_images,
-                                   max_view_error=max_view_error, jobs=default_jobs(jobs), overwrite=overwrite,
-                                   progress=progress_printer("searched image"))
+    o = intrinsics_options
+    board = _board(board_options, required=True)
+    doc = run_calibrate_intrinsics(expand_images(images), output, board, dist_model=o.dist_model,
+                                   min_images=o.min_images, max_view_error=o.max_view_error, jobs=default_jobs(jobs),
+                                   overwrite=overwrite, progress=progress_printer("searched image"))
     if not is_quiet():
         K = doc["K"]
         click.echo(f"calibrated from {doc['images_used']} of {len(doc['images'])} images: RMS {doc['rms']:.3f} px, "
@@ -152,33 +78,17 @@ def intrinsics(images, board_size, square, charuco, marker, dictionary, legacy_c
     click.echo(output)
 
 
-@calibrate.command(name="handeye", cls=ShapesilCommand, short_help="Eye-in-hand flange_from_camera from board images and robot poses.")
+@calibrate.command(name="handeye", cls=ShapesilCommand, stages=(BoardOptions, HandeyeOptions),
+                   short_help="Eye-in-hand flange_from_camera from board images and robot poses.")
 @click.argument("images", nargs=-1, type=click.Path())
 @click.option("--camera", "camera_path", required=True, type=click.Path(dir_okay=False),
               help="The camera's intrinsics (shapesil.camera/1, from `calibrate intrinsics`).")
 @click.option("--poses", "poses_path", required=True, type=click.Path(dir_okay=False),
               help="base_from_flange per image: a 4x4 per line (metres), KUKA E6POS lines, or a capture's views.json.")
-@_board_options(required=False)
-@click.option("--method", type=click.Choice(_METHODS), default="auto", show_default=True,
-              help="OpenCV hand-eye method; auto = the one whose board poses in the base agree best.")
-@click.option("--refine", type=click.Choice(_REFINE), default="auto", show_default=True,
-              help="Reprojection refinement: none, pose (hand-eye and board), camera (also fx fy cx cy), "
-                   "auto (pose; camera only if it halves the error).")
-@click.option("--pose-units", type=click.Choice(_UNITS), default=None,
-              help="Length unit of a 4x4-per-line poses file (default m; E6POS is always mm).")
-@click.option("--units", type=click.Choice(_UNITS), default=None,
-              help="Length unit of the output (default: the poses' unit).")
-@click.option("--board-plane", "record_plane", is_flag=True,
-              help="The board lay on the table the objects will stand on: record its plane as support_plane "
-                   "(and print it, for capture --support-plane).")
-@click.option("--board-thickness", type=click.FloatRange(min=0), default=0.0, show_default=True,
-              help="With --board-plane: the board's thickness in the output's unit (the table lies that much lower "
-                   "once the board is taken away).")
 @jobs_option("Images searched for the board in parallel")
 @output_option("Hand-eye file to write (shapesil.handeye/1).")
 @overwrite_option
-def handeye(images, camera_path, poses_path, board_size, square, charuco, marker, dictionary, legacy_charuco, method,
-            refine, pose_units, units, record_plane, board_thickness, jobs, output, overwrite):
+def handeye(images, camera_path, poses_path, jobs, output, overwrite, board_options, handeye_options):
     """Solve the eye-in-hand transform flange_from_camera from board IMAGES and robot poses.
 
     The i-th image pairs with the i-th pose; an image without a board drops its
@@ -197,12 +107,12 @@ def handeye(images, camera_path, poses_path, board_size, square, charuco, marker
     """
     from stages.calibrate import expand_images, run_calibrate_handeye
 
-    board = _make_board(board_size, square, charuco, marker, dictionary, legacy_charuco)
+    o = handeye_options
     doc = run_calibrate_handeye(camera_path, poses_path, expand_images(images) if images else [], output,
-                                board=board, method=method, refine=refine, pose_units=pose_units, units=units,
-                                jobs=default_jobs(jobs), overwrite=overwrite,
-                                progress=progress_printer("searched image"), record_plane=record_plane,
-                                board_thickness=board_thickness)
+                                board=_board(board_options, required=False), method=o.method, refine=o.refine,
+                                pose_units=o.pose_units, units=o.units, jobs=default_jobs(jobs), overwrite=overwrite,
+                                progress=progress_printer("searched image"), record_plane=o.record_plane,
+                                board_thickness=o.board_thickness)
     if not is_quiet():
         s, a = doc["residuals"]["spread"], doc["residuals"]["axxb"]
         t = doc["flange_from_camera_pose"]["translation"]

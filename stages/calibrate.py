@@ -48,6 +48,7 @@ from stages.formats.fileformats import (
 from stages.formats.robot_poses import UNITS, read_poses, scale_translation, unit_factor
 from stages.geometry.camera_model import Camera
 from stages.geometry.poses import check_rigid, invert, make_transform
+from stages.stage_options import option
 
 log = logging.getLogger("shapesil")
 
@@ -180,6 +181,117 @@ class Board:
                        d.get("marker_m"), d.get("dictionary", "DICT_6X6_250"), bool(d.get("legacy_pattern", False)))
         except (KeyError, TypeError, ValueError) as exc:
             raise ShapesilError(f"{what}: malformed board description ({exc})") from None
+
+
+# --- options -----------------------------------------------------------------
+
+@dataclass(frozen=True)
+class BoardOptions:
+    """The calibration board, as both calibrate commands take it (``[board]`` in a config file).
+
+    Kept as the text a user writes (``9x6``, ``20mm``) so a config file reads like
+    the command line; :meth:`board` parses it and :meth:`check_given` reports a
+    bad value or combination as a usage error.
+    """
+
+    SECTION = "board"
+    board_size: str | None = option(None, "Inner corners per row x rows of inner corners, e.g. 9x6 (also for "
+                                    "ChArUco); calibrate handeye's default: the board recorded in --camera.",
+                                    flag="--board", kind="str", metavar="COLSxROWS")
+    square: str | None = option(None, "Side of one square, with a unit: 20mm, 2cm, 0.02m (calibrate handeye's "
+                                "default: from --camera).", kind="str", metavar="LENGTH")
+    charuco: bool = option(False, "The board is a ChArUco board (needs --marker).")
+    marker: str | None = option(None, "ChArUco marker side, with a unit, e.g. 15mm.", kind="str", metavar="LENGTH")
+    dictionary: str = option("DICT_6X6_250", "ChArUco ArUco dictionary (an OpenCV DICT_* name).")
+    legacy_charuco: bool = option(False, "ChArUco board in OpenCV's pre-4.6 layout (boards with an even number "
+                                  "of rows).")
+
+    def check_given(self, given):
+        """(field, message) for a bad value or combination (the command line's usage errors)."""
+        try:
+            self.board()
+        except _BoardOptionError as exc:
+            if not exc.missing:  # a half-given board is the run's to refuse (intrinsics: a missing option)
+                return [(exc.field, str(exc))]
+        return []
+
+    def board(self):
+        """The Board these options describe, or None when neither --board nor --square is set."""
+        size = square = marker = None
+        try:
+            size = None if self.board_size is None else parse_board_size(self.board_size)
+        except ShapesilError as exc:
+            raise _BoardOptionError("board_size", str(exc)) from None
+        for name in ("square", "marker"):
+            text = getattr(self, name)
+            try:
+                value = None if text is None else parse_length(text)
+            except ShapesilError as exc:
+                raise _BoardOptionError(name, str(exc)) from None
+            square, marker = (value, marker) if name == "square" else (square, value)
+        if size is None and square is None:
+            if self.charuco or marker is not None:
+                raise _BoardOptionError("board_size", "--charuco and --marker need --board and --square")
+            return None
+        if size is None or square is None:
+            missing = ("board_size", "--board") if size is None else ("square", "--square")
+            raise _BoardOptionError(missing[0], f"give both --board and --square ({missing[1]} is missing)",
+                                    missing=True)
+        if marker is not None and not self.charuco:
+            raise _BoardOptionError("marker", "--marker is only for ChArUco boards (add --charuco)")
+        if self.charuco:
+            if marker is None:
+                raise _BoardOptionError("marker", "a ChArUco board needs --marker (the marker side, e.g. 15mm)")
+            if marker >= square:
+                raise _BoardOptionError("marker", "the marker must be smaller than the square")
+            if self.dictionary not in aruco_dictionaries():
+                raise _BoardOptionError("dictionary", f"unknown dictionary {self.dictionary!r}; e.g. DICT_4X4_50, "
+                                        "DICT_5X5_100, DICT_6X6_250")
+        try:
+            return Board(size[0], size[1], square, "charuco" if self.charuco else "chessboard",
+                         marker if self.charuco else None, self.dictionary, self.legacy_charuco)
+        except ShapesilError as exc:
+            raise _BoardOptionError("board_size", str(exc)) from None
+
+
+class _BoardOptionError(ShapesilError):
+    """A bad board option: ``field`` names it; ``missing``: one of --board / --square is not given."""
+
+    def __init__(self, field, message, missing=False):
+        super().__init__(message)
+        self.field = field
+        self.missing = missing
+
+
+@dataclass(frozen=True)
+class IntrinsicsOptions:
+    """``calibrate intrinsics``: how K and the distortion are fitted (``[intrinsics]``)."""
+
+    SECTION = "intrinsics"
+    dist_model: str = option("full", "Distortion to fit: full = k1 k2 p1 p2 k3; no-k3; radial = k1 k2; none.",
+                             choices=DIST_MODELS)
+    min_images: int = option(5, "Fewest usable images to calibrate from.", min=3, max=1_000_000)
+    max_view_error: float | None = option(None, "Reject images whose reprojection error is above this (px). "
+                                          "Default: 3x the median, at least 1 px.", kind="float", min=1e-6, max=1e6)
+
+
+@dataclass(frozen=True)
+class HandeyeOptions:
+    """``calibrate handeye``: the solver and the output's units (``[handeye]``)."""
+
+    SECTION = "handeye"
+    method: str = option("auto", "OpenCV hand-eye method; auto = the one whose board poses in the base agree best.",
+                         choices=("auto",) + HANDEYE_METHODS)
+    refine: str = option("auto", "Reprojection refinement: none, pose (hand-eye and board), camera (also fx fy cx "
+                         "cy), auto (pose; camera only if it halves the error).", choices=REFINE_MODES)
+    pose_units: str | None = option(None, "Length unit of a 4x4-per-line poses file (default m; E6POS is always "
+                                    "mm).", kind="str", choices=tuple(UNITS))
+    units: str | None = option(None, "Length unit of the output (default: the poses' unit).", kind="str",
+                               choices=tuple(UNITS))
+    record_plane: bool = option(False, "The board lay on the table the objects will stand on: record its plane as "
+                                "support_plane (and print it, for capture --support-plane).", flag="--board-plane")
+    board_thickness: float = option(0.0, "With --board-plane: the board's thickness in the output's unit (the table "
+                                    "lies that much lower once the board is taken away).", min=0, max=1e6)
 
 
 # --- detection ---------------------------------------------------------------
@@ -876,6 +988,41 @@ def run_calibrate_handeye(camera_path, poses_path, images, output, board=None, m
     """
     output = Path(output)
     check_output(output, overwrite, inputs=[camera_path, poses_path] + list(images))
+    camera, board, poses, images, units_out = _handeye_inputs(camera_path, poses_path, images, board, pose_units, units)
+    detections = detect_images(images, board, jobs, progress)
+    for d in detections:
+        if (d.width, d.height) != (camera.width, camera.height):
+            raise ShapesilError(f"{d.path}: image is {d.width}x{d.height} but the camera in {camera_path} "
+                                f"is {camera.width}x{camera.height}")
+    used = [i for i, d in enumerate(detections) if d.found]
+    for i, d in enumerate(detections):
+        if not d.found:
+            log.warning("warning: %s: %s; dropping its pose (%s)", d.path, d.reason, poses.labels[i])
+    B = poses.base_from_flange[used]
+    res = calibrate_handeye(B, [detections[i] for i in used], camera, board, poses.units, method, refine,
+                            what=f"{poses_path}")
+    for note in res["notes"]:
+        log.info("%s", note)
+    doc = handeye_document(res, detections, poses, board, units_out, camera_path, poses_path, output.parent)
+    doc["options"] = {"method": method, "refine": refine, "pose_units": pose_units, "units": units,
+                      "board": board.to_dict()}
+    doc["software"] = f"shapesil {__version__} calibrate handeye"
+    if record_plane:
+        f = unit_factor(poses.units, units_out)
+        X = scale_translation(res["flange_from_camera"], f)
+        T = scale_translation(res["base_from_target"], f)
+        base_from_camera = np.einsum("nij,jk->nik", scale_translation(B, f), X)
+        plane = board_plane(T, base_from_camera, board_thickness)
+        doc["support_plane"] = [clean_float(v) for v in plane]
+        doc["support_plane_note"] = ("the calibration board's plane in the base frame, normal towards the cameras"
+                                     + (f", moved down by the board's thickness {board_thickness:g} {units_out}"
+                                        if board_thickness else "") + "; pass it to capture --support-plane")
+    write_json(output, doc)
+    return doc
+
+
+def _handeye_inputs(camera_path, poses_path, images, board, pose_units, units):
+    """(camera, board, poses, images, output unit) read and checked for ``run_calibrate_handeye``."""
     camera, cam_doc = read_camera(camera_path)
     if board is None:
         if "board" not in cam_doc:
@@ -897,25 +1044,15 @@ def run_calibrate_handeye(camera_path, poses_path, images, output, board=None, m
     if board.symmetric:
         log.warning("warning: a %dx%d chessboard looks the same turned by 180 degrees, so its origin can flip "
                     "between views; prefer a board with an odd and an even number of corners", board.cols, board.rows)
+    return camera, board, poses, images, units_out
 
-    detections = detect_images(images, board, jobs, progress)
-    for d in detections:
-        if (d.width, d.height) != (camera.width, camera.height):
-            raise ShapesilError(f"{d.path}: image is {d.width}x{d.height} but the camera in {camera_path} "
-                                f"is {camera.width}x{camera.height}")
-    used = [i for i, d in enumerate(detections) if d.found]
-    for i, d in enumerate(detections):
-        if not d.found:
-            log.warning("warning: %s: %s; dropping its pose (%s)", d.path, d.reason, poses.labels[i])
-    B = poses.base_from_flange[used]
-    res = calibrate_handeye(B, [detections[i] for i in used], camera, board, poses.units, method, refine,
-                            what=f"{poses_path}")
-    for note in res["notes"]:
-        log.info("%s", note)
+
+def handeye_document(res, detections, poses, board, units_out, camera_path, poses_path, out_dir):
+    """The shapesil.handeye/1 document of a ``calibrate_handeye`` result (lengths in ``units_out``;
+    paths relative to ``out_dir``), without its options and software stamp."""
     f = unit_factor(poses.units, units_out)
     X = scale_translation(res["flange_from_camera"], f)
     T = scale_translation(res["base_from_target"], f)
-    out_dir = output.parent
     samples = []
     k = 0
     for i, d in enumerate(detections):
@@ -951,25 +1088,12 @@ def run_calibrate_handeye(camera_path, poses_path, images, output, board=None, m
             "axxb": _metrics(res["axxb"]),
             "reprojection_rms_px": clean_float(res["reprojection_rms_px"], 6),
         },
-        "samples_used": len(used),
+        "samples_used": k,
         "methods": methods,
         "notes": res["notes"],
         "poses": {"file": rel(Path(poses_path).resolve(), out_dir.resolve()), "kind": poses.kind, "units": poses.units},
         "samples": samples,
         "board": board.to_dict(),
-        "options": {"method": method, "refine": refine, "pose_units": pose_units, "units": units,
-                    "board": board.to_dict()},
-        "software": f"shapesil {__version__} calibrate handeye",
     }
     doc["camera"]["K"] = _matrix(res["camera"].K)
-    if record_plane:
-        base_from_camera = np.einsum("nij,jk->nik", scale_translation(B, f), X)
-        plane = board_plane(T, base_from_camera, board_thickness)
-        doc["support_plane"] = [clean_float(v) for v in plane]
-        doc["support_plane_note"] = ("the calibration board's plane in the base frame, normal towards the cameras"
-                                     + (f", moved down by the board's thickness {board_thickness:g} {units_out}"
-                                        if board_thickness else "") + "; pass it to capture --support-plane")
-    write_json(output, doc)
     return doc
-
-

@@ -308,15 +308,10 @@ def _required_arguments(cmd):
 
 
 # free-text options whose text has a grammar: a non-default value they accept
-STR_VALUES = {"parts": "3"}
-
-# calibrate's own options (--board, ...) are not on the options model yet (issue 21)
-MOVING = {"calibrate": pytest.mark.xfail(strict=False, reason="calibrate options are not on the options model yet "
-                                                              "(issue 21)")}
+STR_VALUES = {"parts": "3", "dictionary": "DICT_4X4_50"}
 
 
-@pytest.mark.parametrize("path", [pytest.param(p, marks=MOVING[p[0]]) if p[0] in MOVING else p
-                                  for p in sorted(all_commands())], ids=" ".join)
+@pytest.mark.parametrize("path", sorted(all_commands()), ids=" ".join)
 def test_every_option_round_trips_through_a_config_file_and_reaches_the_run(path, tmp_path, monkeypatch):
     cmd = all_commands()[path]
     args, seed, first = _flags_and_seed(path, cmd, tmp_path)
