@@ -149,7 +149,7 @@ def test_agreement_metrics_perfect_and_non_convex(tmp_path):
     x = np.array([0.3, 0.25, 0.35, 2.5, 2.4, 0.3, 0.7, 0.2, 0.0, 0.0, 0.0])
     views_path = make_capture(tmp_path / "cap", x=x, dist=None)
     for v in read_views(views_path).views:
-        agr, polys = rp.view_agreement(x, v, v.load_silhouette())
+        agr, polys = rp.outline_agreement(x, v, v.load_silhouette())
         assert agr["iou"] > 0.995 and agr["outline_mean_px"] < 0.7 and agr["outline_max_px"] < 1.5
 
 
