@@ -10,7 +10,7 @@ from stages.robot.driver import MotionSettings
 from stages.robot.netcam import CameraSettings
 from stages.robot.view_planning import Workspace
 
-from .options import is_quiet, output_option, overwrite_option, shapesil_command, support_plane_option, warn
+from .options import is_quiet, output_option, overwrite_option, shapesil_command, support_plane_option
 
 
 def _robot_address(value):
@@ -95,7 +95,6 @@ def capture(robot, robot_driver, driver_options, from_dir, output, intrinsics, h
         if not is_quiet():
             click.echo(msg, err=True)
 
-    from stages.formats.recorded import RecordedCapture
     from stages.robot.capture import RobotCapture, run_capture
 
     cam, plan = camera_options, views_options
@@ -108,6 +107,8 @@ def capture(robot, robot_driver, driver_options, from_dir, output, intrinsics, h
         used = [k for k, v in robot_only.items() if v is not None]
         if used:
             raise click.UsageError(f"{', '.join(used)} apply to --robot captures, not --from-dir")
+        from stages.formats.recorded import RecordedCapture
+
         rec = RecordedCapture(from_dir, kind, select, units, plan.poses_file, plan.pose_units, intrinsics, handeye,
                               images_dir)
         path = run_capture(output, recorded=rec, overwrite=overwrite, report=report, support_plane=support_plane)
@@ -120,6 +121,17 @@ def capture(robot, robot_driver, driver_options, from_dir, output, intrinsics, h
         raise click.UsageError("--poses gives the views explicitly; drop --target/--distance")
     if plan.target and plan.distance is None and not resume:
         raise click.UsageError("--target needs --distance (how far the camera stays from the object)")
+    cfg = _robot_config(robot, robot_driver, driver_options, opc_server, robot_items, program, allow_modes,
+                        robot_options)
+    rc = RobotCapture(cfg, intrinsics, handeye, camera=cam, camera_password=camera_password, plan=plan,
+                      workspace=workspace_options, robot_model=robot_model, model_base=model_base, model_tip=model_tip)
+    path = run_capture(output, robot=rc, overwrite=overwrite, resume=resume, report=report,
+                       support_plane=support_plane)
+    click.echo(str(path))
+
+
+def _robot_config(robot, robot_driver, driver_options, opc_server, robot_items, program, allow_modes, motion):
+    """The driver (--robot-driver) or the KUKA RobotConfig (--robot) the options describe."""
     from stages.errors import ShapesilError
     from stages.robot.driver import make_driver, parse_driver_options
     from stages.robot.kuka_robot import DEFAULT_MODES, RobotConfig, parse_items
@@ -130,24 +142,17 @@ def capture(robot, robot_driver, driver_options, from_dir, output, intrinsics, h
         if used:
             raise click.UsageError(f"{', '.join(used)} apply to the KUKA driver, not --robot-driver")
         try:
-            cfg = make_driver(robot_driver, robot, parse_driver_options(driver_options), robot_options)
+            return make_driver(robot_driver, robot, parse_driver_options(driver_options), motion)
         except ShapesilError as exc:
             raise click.UsageError(str(exc)) from None
-    else:
-        if driver_options:
-            raise click.UsageError("--driver-option applies to --robot-driver")
-        protocol, host, port = _robot_address(robot)
-        if opc_server and protocol != "opc":
-            raise click.UsageError("--opc-server applies to an OpenOPC gateway (--robot opc://HOST), not KukaVarProxy")
-        try:
-            items = parse_items(robot_items)
-        except ShapesilError as exc:
-            raise click.BadParameter(str(exc).split(": ", 1)[-1], param_hint="--robot-item") from None
-        cfg = RobotConfig(host=host, port=port, protocol=protocol, opc_server=opc_server, items=items,
-                          program=program or None, allowed_modes=tuple(allow_modes) or DEFAULT_MODES,
-                          motion=robot_options)
-    rc = RobotCapture(cfg, intrinsics, handeye, camera=cam, camera_password=camera_password, plan=plan,
-                      workspace=workspace_options, robot_model=robot_model, model_base=model_base, model_tip=model_tip)
-    path = run_capture(output, robot=rc, overwrite=overwrite, resume=resume, report=report,
-                       support_plane=support_plane)
-    click.echo(str(path))
+    if driver_options:
+        raise click.UsageError("--driver-option applies to --robot-driver")
+    protocol, host, port = _robot_address(robot)
+    if opc_server and protocol != "opc":
+        raise click.UsageError("--opc-server applies to an OpenOPC gateway (--robot opc://HOST), not KukaVarProxy")
+    try:
+        items = parse_items(robot_items)
+    except ShapesilError as exc:
+        raise click.BadParameter(str(exc).split(": ", 1)[-1], param_hint="--robot-item") from None
+    return RobotConfig(host=host, port=port, protocol=protocol, opc_server=opc_server, items=items,
+                       program=program or None, allowed_modes=tuple(allow_modes) or DEFAULT_MODES, motion=motion)

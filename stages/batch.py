@@ -536,6 +536,58 @@ def run_batch(root, results_dir, options=None, jobs=None, scheduler=None, force=
     results_dir = Path(results_dir)
     options = (options or BatchOptions()).resolved()
     jobs = jobs or os.cpu_count() or 1
+    datasets = _check_batch_folders(root, results_dir, overwrite)
+    client = connect_dask(scheduler) if scheduler else None  # unreachable: fail before writing anything
+    created = _open_results_dir(results_dir, client)
+    opt_hash = options_hash(options)
+    opt_dict = options.to_dict()
+    write_json(results_dir / "batch.json", {"format": BATCH_FORMAT, "root": str(root.resolve()), "options": opt_dict,
+                                            "options_sha256": opt_hash, "datasets": len(datasets)})
+
+    def tasks():
+        for d in datasets:
+            yield {"name": d.name, "views": str(d.views.resolve()), "truth": str(d.truth.resolve()) if d.truth else None,
+                   "out_dir": str((results_dir / d.name).resolve()), "results_dir": str(results_dir.resolve()),
+                   "options": options, "options_hash": opt_hash, "force": force}
+
+    tally = _Tally(results_dir / f".summary.jsonl.tmp-{os.getpid()}-spool", len(datasets), progress)
+    if progress:
+        progress(None, 0, len(datasets))
+    stage_log = logging.getLogger("shapesil")
+    level = stage_log.level
+    stage_log.setLevel(logging.ERROR)  # per-dataset warnings go to each run.json, not over the progress bar
+    t0 = time.perf_counter()
+    try:
+        if client is not None:
+            _run_dask(tasks(), client, tally.on_row, jobs)
+        else:  # worker processes even for one job: single-threaded BLAS, and a crash stays in its dataset
+            _run_pool(tasks(), jobs, tally.on_row)
+    except BaseException:
+        tally.spool.close()
+        tally.spool_path.unlink(missing_ok=True)
+        if tally.done == 0:  # nothing was run: leave nothing behind
+            (results_dir / "batch.json").unlink(missing_ok=True)
+            if created and not any(results_dir.iterdir()):
+                results_dir.rmdir()
+        raise
+    finally:
+        stage_log.setLevel(level)
+    wall = time.perf_counter() - t0
+    tally.spool.close()
+    counts = tally.counts
+    agg = aggregate(tally.metrics)
+    summary_json, summary_csv = results_dir / "summary.json", results_dir / "summary.csv"
+    try:
+        _write_summaries(tally.spool_path, summary_json, summary_csv, root, opt_dict, counts, agg, wall, jobs,
+                         scheduler)
+    finally:
+        tally.spool_path.unlink(missing_ok=True)
+    processed = counts["total"] - counts["skipped"]
+    return BatchResult(counts, agg, summary_json, summary_csv, tally.failed, wall, processed)
+
+
+def _check_batch_folders(root, results_dir, overwrite):
+    """The captures under ``root``, once ``results_dir`` is known to be a results folder a batch may write."""
     if root.is_dir() and results_dir.resolve() == root.resolve():
         raise ShapesilError(f"{results_dir}: is the folder this batch reads (ROOT); choose a results folder "
                             "outside it")
@@ -548,7 +600,11 @@ def run_batch(root, results_dir, options=None, jobs=None, scheduler=None, force=
     check_not_input(results_dir, input_folders=[root], folder=True)
     _check_results_dir(results_dir, overwrite)
     check_output(results_dir, True, folder=True, inputs=[root] + [d.views for d in datasets])
-    client = connect_dask(scheduler) if scheduler else None  # unreachable: fail before writing anything
+    return datasets
+
+
+def _open_results_dir(results_dir, client):
+    """Create ``results_dir`` (True if it was not there) and clear what killed runs left in it."""
     created = not results_dir.exists()
     try:
         results_dir.mkdir(parents=True, exist_ok=True)
@@ -561,71 +617,37 @@ def run_batch(root, results_dir, options=None, jobs=None, scheduler=None, force=
         pid = stale.stem.rsplit("-", 1)[-1]
         if pid.isdigit() and not pid_alive(int(pid)):
             stale.unlink(missing_ok=True)
-    opt_hash = options_hash(options)
-    opt_dict = options.to_dict()
-    write_json(results_dir / "batch.json", {"format": BATCH_FORMAT, "root": str(root.resolve()), "options": opt_dict,
-                                            "options_sha256": opt_hash, "datasets": len(datasets)})
+    return created
 
-    def tasks():
-        for d in datasets:
-            yield {"name": d.name, "views": str(d.views.resolve()), "truth": str(d.truth.resolve()) if d.truth else None,
-                   "out_dir": str((results_dir / d.name).resolve()), "results_dir": str(results_dir.resolve()),
-                   "options": options, "options_hash": opt_hash, "force": force}
 
-    counts = {"total": len(datasets), "ok": 0, "failed": 0, "skipped": 0}
-    metrics = {k: [] for k, _ in AGGREGATE_KEYS}
-    failed = []
-    done = [0]
-    spool_path = results_dir / f".summary.jsonl.tmp-{os.getpid()}-spool"
-    spool = open(spool_path, "w", encoding="utf-8")
+class _Tally:
+    """The rows as they come back (in the parent): counts, metrics to aggregate, failures, the spool."""
 
-    def on_row(row):
-        done[0] += 1
-        counts[row["status"]] += 1
+    def __init__(self, spool_path, total, progress):
+        self.counts = {"total": total, "ok": 0, "failed": 0, "skipped": 0}
+        self.metrics = {k: [] for k, _ in AGGREGATE_KEYS}
+        self.failed = []
+        self.done = 0
+        self.total = total
+        self.progress = progress
+        self.spool_path = spool_path
+        self.spool = open(spool_path, "w", encoding="utf-8")
+
+    def on_row(self, row):
+        self.done += 1
+        self.counts[row["status"]] += 1
         if row.get("skipped"):
-            counts["skipped"] += 1
+            self.counts["skipped"] += 1
         if row["status"] == "failed":
-            failed.append((row["name"], row.get("error"), row.get("log")))
+            self.failed.append((row["name"], row.get("error"), row.get("log")))
         else:  # ok, run now or skipped (its stored row still describes the current result)
             for k, block in AGGREGATE_KEYS:
                 v = (row.get(block) or {}).get(k)
                 if isinstance(v, (int, float)) and not isinstance(v, bool):
-                    metrics[k].append(float(v))
-        spool.write(json.dumps(row, default=float) + "\n")
-        if progress:
-            progress(row, done[0], len(datasets))
-
-    if progress:
-        progress(None, 0, len(datasets))
-    stage_log = logging.getLogger("shapesil")
-    level = stage_log.level
-    stage_log.setLevel(logging.ERROR)  # per-dataset warnings go to each run.json, not over the progress bar
-    t0 = time.perf_counter()
-    try:
-        if client is not None:
-            _run_dask(tasks(), client, on_row, jobs)
-        else:  # worker processes even for one job: single-threaded BLAS, and a crash stays in its dataset
-            _run_pool(tasks(), jobs, on_row)
-    except BaseException:
-        spool.close()
-        spool_path.unlink(missing_ok=True)
-        if done[0] == 0:  # nothing was run: leave nothing behind
-            (results_dir / "batch.json").unlink(missing_ok=True)
-            if created and not any(results_dir.iterdir()):
-                results_dir.rmdir()
-        raise
-    finally:
-        stage_log.setLevel(level)
-    wall = time.perf_counter() - t0
-    spool.close()
-    agg = aggregate(metrics)
-    summary_json, summary_csv = results_dir / "summary.json", results_dir / "summary.csv"
-    try:
-        _write_summaries(spool_path, summary_json, summary_csv, root, opt_dict, counts, agg, wall, jobs, scheduler)
-    finally:
-        spool_path.unlink(missing_ok=True)
-    processed = counts["total"] - counts["skipped"]
-    return BatchResult(counts, agg, summary_json, summary_csv, failed, wall, processed)
+                    self.metrics[k].append(float(v))
+        self.spool.write(json.dumps(row, default=float) + "\n")
+        if self.progress:
+            self.progress(row, self.done, self.total)
 
 
 def _write_summaries(spool_path, summary_json, summary_csv, root, opt_dict, counts, agg, wall, jobs, scheduler):

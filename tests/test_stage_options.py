@@ -281,7 +281,7 @@ def _args_for(cmd):
 def _flags_and_seed(path, cmd, tmp_path):
     """(flags, seed config) setting every option: an option the chosen values exclude on the command line
     (a colour threshold with another --segment-method) goes into the seed config, where it is allowed."""
-    from shapesil_cli.options import _toml_value
+    from shapesil_cli.options import toml_value as _toml_value
 
     args, seed = _args_for(cmd), {}
     cfg = tmp_path / "seed.toml"

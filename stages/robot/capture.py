@@ -459,26 +459,7 @@ def run_robot_capture(rc, out_dir, overwrite=False, resume=False, report=None):
 
     report = report or (lambda msg: None)
     out_dir = Path(out_dir)
-    fresh = not (resume and (out_dir / "views.json").is_file())
-    if fresh:  # read the calibration before the folder exists: a bad file leaves nothing behind
-        if rc.intrinsics is None or rc.handeye is None:
-            raise ShapesilError("a robot capture needs the camera calibration (--intrinsics camera.json) and the "
-                                "hand-eye calibration (--handeye handeye.json)")
-        check_not_input(out_dir, [rc.intrinsics, rc.handeye, getattr(rc.plan, "poses_file", None)], folder=True)
-        calib = read_calibration(rc.intrinsics, rc.handeye)
-    existing = _prepare_output(out_dir, overwrite, resume)
-    if existing is not None:
-        cap = existing["capture"]
-        calib = _check_resume_calibration(rc, out_dir, cap["calibration"])
-        _check_resume_plan(rc, cap["plan"], out_dir / "views.json")
-    _units_scale(calib)
-    if rc.robot_model is not None:
-        import dataclasses
-
-        from stages.robot.view_planning import read_urdf
-
-        rc = dataclasses.replace(rc, workspace=dataclasses.replace(
-            rc.workspace, model=read_urdf(rc.robot_model, rc.model_base, rc.model_tip)))
+    rc, calib, existing = _robot_capture_inputs(rc, out_dir, overwrite, resume)
     camera = _camera_for(rc, calib)
     robot = _driver_for(rc)
     recorder = None
@@ -495,14 +476,7 @@ def run_robot_capture(rc, out_dir, overwrite=False, resume=False, report=None):
         if existing is not None:
             header = existing["capture"]
             recorder = _Recorder(out_dir, calib, header)
-            for d in existing["views"]:
-                v = _view_from_record(d, out_dir, calib)
-                if v.image is not None and v.image.is_file():
-                    recorder.add(v)
-            plan_views = [PlannedView(d["name"], d.get("azimuth_deg"), d.get("elevation_deg"),
-                                      np.asarray(d["world_from_camera"], float)) for d in header["plan"]["views"]]
-            plan_rec = header["plan"]
-            done_names = {v.name for v in recorder.views}
+            plan_views, plan_rec, done_names = _resume_views(recorder, existing, out_dir, calib)
             if len(done_names) == len(plan_views):
                 report(f"capture {out_dir} is already complete ({len(plan_views)} views); nothing to do")
                 recorder.save(complete=True)
@@ -510,21 +484,9 @@ def run_robot_capture(rc, out_dir, overwrite=False, resume=False, report=None):
             header.setdefault("resumed", []).append(_iso(time.time()))
             report(f"resuming {out_dir}: {len(done_names)} of {len(plan_views)} views already taken")
         else:
-            header = {
-                "source": "robot", "shapesil_version": __version__, "started": _iso(time.time()),
-                "calibration": _copy_calibration(calib, out_dir),
-                "world_from_base": calib.world_from_base.tolist(),
-                "flange_from_camera": calib.flange_from_camera.tolist(),
-                "robot": robot.describe(), "camera": camera.describe(), "settle_s": rc.camera.settle_s,
-                "workspace": rc.workspace.to_dict(), "plan_options": rc.plan.to_dict(),
-            }
+            header = _new_header(rc, calib, robot, camera, out_dir)
             recorder = _Recorder(out_dir, calib, header)
-            plan_views, plan_rec = _plan(rc, calib, robot, camera, report, out_dir)
-            s = _units_scale(calib)
-            plan_rec["views"] = [{**v.to_dict(), "base_from_flange": flange_target(
-                v.world_from_camera, calib.flange_from_camera, calib.world_from_base).tolist(),
-                "e6pos": format_e6pos(matrix_to_e6pos(_to_mm(flange_target(
-                    v.world_from_camera, calib.flange_from_camera, calib.world_from_base), s)))} for v in plan_views]
+            plan_views, plan_rec = _planned_views(rc, calib, robot, camera, report, out_dir)
             header["plan"] = plan_rec
         header["robot_server"] = getattr(robot, "server_name", None)
         recorder.save()
@@ -544,35 +506,107 @@ def run_robot_capture(rc, out_dir, overwrite=False, resume=False, report=None):
         recorder.save(complete=True)
         return recorder.path
     except KeyboardInterrupt:
-        note = _stop_quietly(robot)
-        _save_quietly(recorder)
-        if recorder is None or "plan" not in recorder.header:
-            _remove_unplanned(out_dir, existing)
-            log.error("capture interrupted before the views were planned%s; nothing kept", f": {note}" if note else "")
-            raise
-        left = [v.name for v in plan_views if v.name not in {w.name for w in recorder.views}]
-        moving = f" while moving to {current['view']}" if current["view"] else ""
-        log.error("capture interrupted%s: %s; kept %d of %s views in %s; continue with --resume, which %s, then "
-                  "takes %s", moving, note or "the arm was not given a move", len(recorder.views),
-                  _n_planned(recorder), out_dir, robot.resume_note(), ", ".join(left) or "nothing")
+        _log_interrupted(robot, recorder, out_dir, existing, plan_views, current["view"])
         raise
     except ShapesilError as exc:
-        note = _stop_quietly(robot)
-        _save_quietly(recorder)
-        if recorder is None or "plan" not in recorder.header:
-            _remove_unplanned(out_dir, existing)
-        kept = len(recorder.views) if recorder else 0
-        extra = f"; {note}" if note else ""
-        if recorder is not None and recorder.header.get("plan"):
-            raise type(exc)(f"{exc}{extra} (kept {kept} of {_n_planned(recorder)} views in {out_dir}; continue with "
-                            "--resume)") from None
-        raise type(exc)(f"{exc}{extra}") from None
+        raise _failed(exc, robot, recorder, out_dir, existing) from None
     finally:
         with contextlib.suppress(Exception):
             robot.close()
         close = getattr(camera, "close", None)
         if close:
             close()
+
+
+def _robot_capture_inputs(rc, out_dir, overwrite, resume):
+    """(rc with its robot model read, calibration, the earlier capture to resume or None); the
+    calibration is read before the folder exists, so a bad file leaves nothing behind."""
+    fresh = not (resume and (out_dir / "views.json").is_file())
+    if fresh:
+        if rc.intrinsics is None or rc.handeye is None:
+            raise ShapesilError("a robot capture needs the camera calibration (--intrinsics camera.json) and the "
+                                "hand-eye calibration (--handeye handeye.json)")
+        check_not_input(out_dir, [rc.intrinsics, rc.handeye, getattr(rc.plan, "poses_file", None)], folder=True)
+        calib = read_calibration(rc.intrinsics, rc.handeye)
+    existing = _prepare_output(out_dir, overwrite, resume)
+    if existing is not None:
+        cap = existing["capture"]
+        calib = _check_resume_calibration(rc, out_dir, cap["calibration"])
+        _check_resume_plan(rc, cap["plan"], out_dir / "views.json")
+    _units_scale(calib)
+    if rc.robot_model is not None:
+        import dataclasses
+
+        from stages.robot.view_planning import read_urdf
+
+        rc = dataclasses.replace(rc, workspace=dataclasses.replace(
+            rc.workspace, model=read_urdf(rc.robot_model, rc.model_base, rc.model_tip)))
+    return rc, calib, existing
+
+
+def _resume_views(recorder, existing, out_dir, calib):
+    """(planned views, plan record, names already taken) of an interrupted capture; the views
+    whose image is there are added to ``recorder``."""
+    for d in existing["views"]:
+        v = _view_from_record(d, out_dir, calib)
+        if v.image is not None and v.image.is_file():
+            recorder.add(v)
+    header = existing["capture"]
+    plan_views = [PlannedView(d["name"], d.get("azimuth_deg"), d.get("elevation_deg"),
+                              np.asarray(d["world_from_camera"], float)) for d in header["plan"]["views"]]
+    return plan_views, header["plan"], {v.name for v in recorder.views}
+
+
+def _new_header(rc, calib, robot, camera, out_dir):
+    """The capture block of a new capture's views.json (copies the calibration into ``out_dir``)."""
+    return {
+        "source": "robot", "shapesil_version": __version__, "started": _iso(time.time()),
+        "calibration": _copy_calibration(calib, out_dir),
+        "world_from_base": calib.world_from_base.tolist(),
+        "flange_from_camera": calib.flange_from_camera.tolist(),
+        "robot": robot.describe(), "camera": camera.describe(), "settle_s": rc.camera.settle_s,
+        "workspace": rc.workspace.to_dict(), "plan_options": rc.plan.to_dict(),
+    }
+
+
+def _planned_views(rc, calib, robot, camera, report, out_dir):
+    """(planned views, plan record with each view's flange target as a matrix and as E6POS)."""
+    plan_views, plan_rec = _plan(rc, calib, robot, camera, report, out_dir)
+    s = _units_scale(calib)
+    plan_rec["views"] = [{**v.to_dict(), "base_from_flange": flange_target(
+        v.world_from_camera, calib.flange_from_camera, calib.world_from_base).tolist(),
+        "e6pos": format_e6pos(matrix_to_e6pos(_to_mm(flange_target(
+            v.world_from_camera, calib.flange_from_camera, calib.world_from_base), s)))} for v in plan_views]
+    return plan_views, plan_rec
+
+
+def _log_interrupted(robot, recorder, out_dir, existing, plan_views, view):
+    """Ctrl-C: stop the arm, keep the views taken, say how to continue."""
+    note = _stop_quietly(robot)
+    _save_quietly(recorder)
+    if recorder is None or "plan" not in recorder.header:
+        _remove_unplanned(out_dir, existing)
+        log.error("capture interrupted before the views were planned%s; nothing kept", f": {note}" if note else "")
+        return
+    left = [v.name for v in plan_views if v.name not in {w.name for w in recorder.views}]
+    moving = f" while moving to {view}" if view else ""
+    log.error("capture interrupted%s: %s; kept %d of %s views in %s; continue with --resume, which %s, then "
+              "takes %s", moving, note or "the arm was not given a move", len(recorder.views),
+              _n_planned(recorder), out_dir, robot.resume_note(), ", ".join(left) or "nothing")
+
+
+def _failed(exc, robot, recorder, out_dir, existing):
+    """An error: stop the arm, keep the views taken; the error to raise, saying what was kept."""
+    note = _stop_quietly(robot)
+    _save_quietly(recorder)
+    if recorder is None or "plan" not in recorder.header:
+        _remove_unplanned(out_dir, existing)
+    kept = len(recorder.views) if recorder else 0
+    extra = f"; {note}" if note else ""
+    if recorder is not None and recorder.header.get("plan"):
+        return type(exc)(f"{exc}{extra} (kept {kept} of {_n_planned(recorder)} views in {out_dir}; continue with "
+                         "--resume)")
+    return type(exc)(f"{exc}{extra}")
 
 
 def _stop_quietly(robot):
