@@ -62,6 +62,7 @@ import numpy as np
 
 from stages.formats.superquadric_file import as_parts
 from stages.geometry import superquadric as sq
+from stages.geometry.masks import mask_iou
 from stages.geometry.rasterize import fill_polygons
 from stages.refine import DEFAULT_POSE_SIGMA, outline_polygon
 
@@ -111,9 +112,7 @@ def view_overlap(x, mask, camera, world_from_camera, k=512):
     proj = fill_polygons([outline_polygon(xk, camera, world_from_camera, k) for xk in as_parts(x)],
                          camera.width, camera.height)
     inter = np.count_nonzero(proj & mask)
-    union = np.count_nonzero(proj | mask)
-    return (inter / union if union else 0.0, inter / max(np.count_nonzero(proj), 1),
-            inter / max(np.count_nonzero(mask), 1))
+    return (mask_iou(proj, mask), inter / max(np.count_nonzero(proj), 1), inter / max(np.count_nonzero(mask), 1))
 
 
 def camera_ratio(refine_info):

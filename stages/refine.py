@@ -73,6 +73,8 @@ from stages.carve import external_contours
 from stages.errors import ShapesilError
 from stages.fit import local_rotation
 from stages.geometry import superquadric as sq
+from stages.geometry.masks import mask_iou
+from stages.geometry.outline import outline_points
 from stages.geometry.poses import invert
 from stages.geometry.rasterize import fill_polygons
 from stages.stage_options import option
@@ -1063,23 +1065,15 @@ def outline_polygon(x, camera, world_from_camera, k=256):
     """The superquadric's outline in a view as a (k, 2) pixel polygon (distorted).
 
     Its vertices are the projected touching points of k support planes, so they
-    lie exactly on the outline."""
-    x = np.asarray(x, dtype=float)
-    v = ViewSilhouette("outline", invert(world_from_camera), camera.focal, np.zeros((0, 2)), np.zeros((0, 2)),
-                       np.zeros(0), np.zeros(0, bool))
-    proj = Projector([v], x[8:11], 1.0)
-    th = np.concatenate([x[0:3], np.minimum(x[3:5], 1.999), np.zeros(6)])
-    _, touch, _ = proj.support(np.zeros(k, int), directions(k), th, sq.rotation(x))
-    return camera.normalized_to_pixels(touch)
+    lie exactly on the outline (``stages.geometry.outline.outline_points``; exponents
+    clamped below 2)."""
+    return camera.normalized_to_pixels(outline_points(x, invert(world_from_camera), k))
 
 
 def view_agreement(x, mask, camera, world_from_camera, k=512):
-    """IoU between the superquadric's projection and a silhouette mask."""
-    poly = outline_polygon(x, camera, world_from_camera, k)
-    proj = fill_polygons([poly], camera.width, camera.height)
-    inter = np.count_nonzero(proj & mask)
-    union = np.count_nonzero(proj | mask)
-    return inter / union if union else 0.0
+    """IoU between the superquadric's projection (its k-point outline filled) and a silhouette mask."""
+    return mask_iou(fill_polygons([outline_polygon(x, camera, world_from_camera, k)], camera.width, camera.height),
+                    mask)
 
 
 def log_refine(info, seconds):

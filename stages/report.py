@@ -11,11 +11,11 @@ was made from):
   and, over it, the fitted superquadric's projected outline, lines scaled to the
   picture (``line_width``), in green and magenta unless those do not stand out on
   what lies under them in every view (``pick_colours``: then the palette pair
-  that does). A superquadric with exponents <= 2 is convex, so its outline is the
-  convex hull of its projected surface; the hull is taken in the undistorted
-  image plane, densified to 1-pixel steps and pushed through the lens distortion
-  (``stages.geometry.camera_model``), so distorted views are drawn right. A
-  non-convex one (an exponent > 2) is drawn as the outline of the union of its
+  that does). The outline is ``stages.geometry.outline``'s: a convex superquadric
+  (exponents < 2) by the touching points of its support planes through the camera
+  centre (exactly on the outline), densified to 1-pixel steps in the undistorted
+  image plane and pushed through the lens distortion, so distorted views are drawn
+  right; a non-convex one (an exponent >= 2) as the outline of the union of its
   projected triangles.
 * ``cloud.png``: the point cloud and the superquadric's outline in three
   orthographic views (world x-y, x-z, y-z), matplotlib's Agg canvas (headless).

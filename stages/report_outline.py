@@ -14,9 +14,9 @@ from stages.geometry.outline import superquadric_outline
 def projected_outline(x, camera, world_from_camera, resolution=128):
     """The superquadric's outline in a view: a list of closed (M, 2) polygons in pixels.
 
-    Convex (e1, e2 <= 2): the convex hull of the projected surface, exact up to the
-    mesh resolution, densified to 1-pixel steps in the undistorted plane before the
-    lens distortion is applied. Non-convex: the boundary of the union of the
+    ``stages.geometry.outline.superquadric_outline``: convex (e1, e2 < 2), the touching
+    points of its support planes, densified to 1-pixel steps in the undistorted plane
+    before the lens distortion is applied; non-convex, the boundary of the union of the
     projected triangles, traced through boundary pixel centres. Raises
     ShapesilError when the superquadric is not entirely in front of the camera.
     """

@@ -1,11 +1,18 @@
 """The superquadric's outline in a camera view, as polygons in pixels and as a mask.
 
-A superquadric with exponents <= 2 is convex, so its outline is the convex hull of
-its projected surface: the hull of the mesh's vertices in the undistorted image
-plane, densified to 1-pixel steps and pushed through the lens distortion
-(``stages.geometry.camera_model``), so distorted views are drawn right. A
-non-convex one (an exponent > 2) is the outline of the union of its projected
-triangles, traced through boundary pixel centres.
+A superquadric with exponents < 2 is convex, so its outline is traced by the planes
+through the camera centre that touch it: for a direction u in the image plane, the
+plane {p : u . p_xy = h p_z} (camera frame) that supports the solid touches it at one
+point, found by Newton's method on h with the superquadric's support function
+(``outline_points``); the projected touching points lie exactly on the outline. The
+polygon of k of them is densified to 1-pixel steps in the undistorted image plane
+and pushed through the lens distortion (``stages.geometry.camera_model``), so
+distorted views are drawn right. A non-convex one (an exponent >= 2) is the outline
+of the union of its projected mesh triangles, traced through boundary pixel centres.
+
+The refinement (``stages.refine``) solves with its own copy of the Newton step, which
+also carries the Jacobians and the cameras' corrections; ``refine.outline_polygon``
+draws through ``outline_points``.
 """
 
 from __future__ import annotations
@@ -35,24 +42,109 @@ def mask_outlines(mask):
     return [c.reshape(-1, 2).astype(float) for c in contours if len(c) >= 2]
 
 
-def superquadric_outline(x, camera, world_from_camera, resolution=128):
+_TINY = 1e-12
+CONVEX_E_MAX = 1.999      # exponents at or above 2 are not convex; the touching-point outline clamps them here
+OUTLINE_POINTS = 1024     # touching points of a picture's outline (chords sag < 0.01 px on a 600 px object)
+
+
+def support_point_local(m, a, e):
+    """(h (N,), X (N, 3)): the support h(m) = max <m, q> of the local superquadric (sizes ``a``,
+    exponents ``e`` < 2) for normals ``m`` (N, 3), and the point X where it is reached."""
+    e1, e2 = e
+    q1, q2 = 2.0 / (2.0 - e1), 2.0 / (2.0 - e2)
+    am = np.maximum(np.abs(m), _TINY)
+    sm = np.where(m < 0, -1.0, 1.0)
+    lx, ly, lz = np.log(am[:, 0] * a[0]), np.log(am[:, 1] * a[1]), np.log(am[:, 2] * a[2])
+    la = np.logaddexp(q2 * lx, q2 * ly) / q2
+    Lh = np.logaddexp(q1 * la, q1 * lz) / q1
+    tx, ty = np.exp(q2 * (lx - la)), np.exp(q2 * (ly - la))
+    s1, s1z = np.exp(q1 * (la - Lh)), np.exp(q1 * (lz - Lh))
+    h = np.exp(Lh)
+    X = np.empty_like(m)
+    X[:, 0] = h * s1 * tx / am[:, 0] * sm[:, 0]
+    X[:, 1] = h * s1 * ty / am[:, 1] * sm[:, 1]
+    X[:, 2] = h * s1z / am[:, 2] * sm[:, 2]
+    return h, X
+
+
+def outline_directions(k):
+    """(k, 2) unit directions in the image plane, evenly spread (half a step off the x axis)."""
+    t = (np.arange(k) + 0.5) * (2 * np.pi / k)
+    return np.column_stack([np.cos(t), np.sin(t)])
+
+
+def outline_points(x, camera_from_world, k, iterations=40):
+    """(k, 2) normalized (undistorted) image points where the planes through the camera centre
+    that support superquadric ``x`` (11,) in ``outline_directions(k)`` touch it: points exactly on
+    its outline, in order around it. Exponents are clamped to CONVEX_E_MAX. A touching point
+    behind the camera (the solid reaches behind it) is NaN."""
+    x = np.asarray(x, dtype=float)
+    a, e = x[0:3], np.minimum(x[3:5], CONVEX_E_MAX)
+    R = sq.rotation(x)
+    Rcw = np.asarray(camera_from_world, float)[:3, :3]
+    origin = -Rcw.T @ np.asarray(camera_from_world, float)[:3, 3]
+    u = outline_directions(k)
+    A = u[:, 0:1] * Rcw[0] + u[:, 1:2] * Rcw[1]     # Rcw^T (u, 0)
+    B = np.broadcast_to(Rcw[2], A.shape)            # Rcw^T z
+    d = np.broadcast_to(x[8:11] - origin, A.shape)  # the centre relative to the camera
+    h_centre = np.einsum("ij,ij->i", A, d) / np.maximum(np.einsum("ij,ij->i", B, d), _TINY)
+    h = h_centre.copy()
+    with np.errstate(all="ignore"):
+        for _ in range(iterations):  # g(h) = n.d + support(n) is convex in h: Newton from the centre is monotone
+            n = A - h[:, None] * B
+            hl, X = support_point_local(n @ R, a, e)
+            g = np.einsum("ij,ij->i", n, d) + hl
+            gp = -np.einsum("ij,ij->i", B, d + X @ R.T)  # = -depth of the touching point (< 0)
+            step = g / np.minimum(gp, -_TINY)
+            bad = ~np.isfinite(step)
+            if bad.any():
+                h = np.where(bad, h_centre, h - np.where(bad, 0.0, step))
+                continue
+            h = h - step
+            if np.abs(step).max(initial=0.0) < 1e-12:
+                break
+    n = A - h[:, None] * B
+    _, X = support_point_local(n @ R, a, e)
+    W = d + X @ R.T
+    lost = ~(np.einsum("ij,ij->i", B, W) > _TINY)
+    if lost.any():
+        h = np.where(lost, np.nan, h)
+        _, X = support_point_local((A - h[:, None] * B) @ R, a, e)
+        W = d + X @ R.T
+    Xc = W @ Rcw.T
+    return Xc[:, :2] / np.maximum(Xc[:, 2:3], _TINY)
+
+
+def superquadric_outline(x, camera, world_from_camera, resolution=128, k=OUTLINE_POINTS):
     """(outline polygons, mask) of superquadric ``x`` (11,) seen by ``camera`` at ``world_from_camera``.
 
     polygons: a list of closed (M, 2) float64 polygons in (distorted) pixels; mask:
-    (height, width) bool, the pixels whose centre the projection covers. Exact up to
-    the mesh ``resolution``. Raises ShapesilError when the superquadric is not
-    entirely in front of the camera.
+    (height, width) bool, the pixels whose centre the projection covers. Convex
+    (e1, e2 < 2): the ``k`` touching points of ``outline_points``, densified to 1-pixel
+    steps; non-convex: the outline of its mesh (``resolution``) triangles. Raises
+    ShapesilError when the superquadric is not entirely in front of the camera.
     """
-    from scipy.spatial import ConvexHull
-
+    x = np.asarray(x, dtype=float)
+    camera_from_world = invert(world_from_camera)
+    if x[3] < 2.0 and x[4] < 2.0:
+        _check_in_front(x, camera_from_world)
+        touch = outline_points(x, camera_from_world, k)
+        polys = [camera.normalized_to_pixels(densify(touch, 1.0 / camera.focal))]
+        return polys, fill_polygons(polys, camera.width, camera.height)
     V, F = sq.mesh(x, resolution=resolution)
-    Vc = apply(invert(world_from_camera), V)
+    Vc = apply(camera_from_world, V)
     if Vc[:, 2].min() <= 1e-9 * max(1.0, float(np.abs(Vc).max())):
         raise ShapesilError("the superquadric is not entirely in front of the camera")
     xy = Vc[:, :2] / Vc[:, 2:3]
-    if x[3] <= 2.0 and x[4] <= 2.0:
-        hull = xy[ConvexHull(xy).vertices]
-        polys = [camera.normalized_to_pixels(densify(hull, 1.0 / camera.focal))]
-        return polys, fill_polygons(polys, camera.width, camera.height)
     mask = fill_triangles(camera.normalized_to_pixels(xy)[F], camera.width, camera.height)
     return mask_outlines(mask), mask
+
+
+def _check_in_front(x, camera_from_world):
+    """ShapesilError unless convex ``x`` lies entirely in front of the camera (its nearest point along
+    the optical axis, from the support function, at depth > 0)."""
+    z = np.asarray(camera_from_world, float)[2, :3]
+    centre_depth = float(z @ x[8:11] + camera_from_world[2, 3])
+    reach, _ = support_point_local((-z @ sq.rotation(x))[None], x[0:3], x[3:5])
+    if centre_depth - float(reach[0]) <= 1e-9 * max(1.0, abs(centre_depth) + float(np.max(x[0:3]))):
+        raise ShapesilError("the superquadric is not entirely in front of the camera")

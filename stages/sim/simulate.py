@@ -161,7 +161,16 @@ def _hull_outline(xy, camera, step_px=1.0):
 
 
 def render_silhouette(solid, camera, world_from_camera, resolution=192):
-    """(H, W) bool: pixels whose centre sees the solid (lens distortion honoured)."""
+    """(H, W) bool: pixels whose centre sees the solid (lens distortion honoured).
+
+    This is the truth the product is tested against, so it is drawn apart from the
+    product's outline (``stages.geometry.outline``) on purpose: any solid through its
+    own triangle mesh (a convex part as the hull of its projected vertices, the
+    others triangle by triangle), with the lens through OpenCV's ``projectPoints``
+    (``stages.sim.lens``); the product traces a superquadric by the touching points of
+    its support planes and distorts through ``stages.geometry.camera_model``. Sharing
+    either would let an error in it cancel out of every accuracy test.
+    """
     cam_from_world = invert(world_from_camera)
     polys, tris = [], []
     for part in solid.parts():
