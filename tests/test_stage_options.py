@@ -281,7 +281,7 @@ def _args_for(cmd):
 def _flags_and_seed(path, cmd, tmp_path):
     """(flags, seed config) setting every option: an option the chosen values exclude on the command line
     (a colour threshold with another --segment-method) goes into the seed config, where it is allowed."""
-    from shapesil_cli.options import _toml_value
+    from shapesil_cli.options import toml_value as _toml_value
 
     args, seed = _args_for(cmd), {}
     cfg = tmp_path / "seed.toml"
@@ -308,15 +308,10 @@ def _required_arguments(cmd):
 
 
 # free-text options whose text has a grammar: a non-default value they accept
-STR_VALUES = {"parts": "3"}
-
-# calibrate's own options (--board, ...) are not on the options model yet (issue 21)
-MOVING = {"calibrate": pytest.mark.xfail(strict=False, reason="calibrate options are not on the options model yet "
-                                                              "(issue 21)")}
+STR_VALUES = {"parts": "3", "dictionary": "DICT_4X4_50"}
 
 
-@pytest.mark.parametrize("path", [pytest.param(p, marks=MOVING[p[0]]) if p[0] in MOVING else p
-                                  for p in sorted(all_commands())], ids=" ".join)
+@pytest.mark.parametrize("path", sorted(all_commands()), ids=" ".join)
 def test_every_option_round_trips_through_a_config_file_and_reaches_the_run(path, tmp_path, monkeypatch):
     cmd = all_commands()[path]
     args, seed, first = _flags_and_seed(path, cmd, tmp_path)
