@@ -499,7 +499,27 @@ def _selection_rule(opt, forced):
             "residuals (11 parameters a part) prefers them; fewer parts that agree as well win")
 
 
-def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_options=None, plane=None):
+@dataclass(frozen=True)
+class PartsGate:
+    """Whether parts are asked for (``asked``: a carved cloud and not ``--parts 1``) and will be
+    tried (``try_parts``: forced, or the carved hull is concave), with the hull's ``concavity``."""
+    asked: bool
+    try_parts: bool
+    concavity: float | None
+
+
+def parts_gate(points, options=None):
+    """The ``PartsGate`` of a carved cloud (N, 3) or None under ``options`` (PartsOptions)."""
+    opt = options or PartsOptions()
+    forced = opt.count()
+    if points is None or forced == 1:
+        return PartsGate(False, False, None)
+    conc = hull_concavity(points)
+    return PartsGate(True, forced is not None or conc >= opt.concavity, conc)
+
+
+def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_options=None, plane=None,
+                 concavity=None):
     """The parts that describe the object: from the one-part answer ``x1`` (11,), the carved
     cloud (N, 3), the silhouettes (masks, views; and their refinement form). For each number
     of parts K two starts are refined (the hull cut into K convex pieces, and the best K - 1
@@ -512,7 +532,7 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
     if forced == 1:
         info.update(chosen=1, reason="forced")
         return PartsDecision(one, info)
-    info["concavity"] = conc = hull_concavity(points)
+    info["concavity"] = conc = hull_concavity(points) if concavity is None else float(concavity)
     if forced is None and conc < opt.concavity:
         info.update(chosen=1, reason=f"the carved hull is convex (concavity {conc:.3f} < {opt.concavity:g})",
                     time_s=time.perf_counter() - t0)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +37,7 @@ from stages.formats.superquadric_file import superquadric_document
 from stages.formats.viewset import read_views, truth_of, write_views
 from stages.geometry import superquadric as sq
 from stages.geometry.plane import parse_plane, plane_to_list
-from stages.parts import PartsOptions, choose_parts
+from stages.parts import PartsOptions, choose_parts, parts_gate
 from stages.refine import RefineOptions, log_refine, prepare_view, refine, rest_on_plane
 from stages.segment import SegmentOptions
 from stages.stage_options import option
@@ -145,18 +145,32 @@ def refine_on_views(x_thesis, masks, views, opt, plane=None, calibration=None, p
     if opt.do_refine:
         t0 = time.perf_counter()
         silhouettes = [prepare_view(m, v.camera, v.world_from_camera, v.name, opt.refine) for m, v in zip(masks, views)]
-        x, refine_info = refine(x, silhouettes, opt.refine, progress=StepProgress(progress, "refine"), plane=plane,
-                                calibration=calibration)
+        gate = parts_gate(points, opt.parts)
+        # parts will be tried: the one superquadric they are weighed against is refined from its best start
+        # only (no retries, no second bounded search: on an object one superquadric cannot describe they
+        # spend half the time and gain nothing); it is refined in full only if one part is kept
+        one_opt = replace(opt.refine, retries=0, bounded_search=False) if gate.try_parts else opt.refine
+        x1, refine_info = refine(x, silhouettes, one_opt, progress=StepProgress(progress, "refine"), plane=plane,
+                                 calibration=calibration)
         t["refine"] = time.perf_counter() - t0
         log_refine(refine_info, t["refine"])
-        if points is not None and opt.parts.count() != 1:
+        if gate.asked:
             t0 = time.perf_counter()
-            decision = choose_parts(_canonical(x, plane), points, masks, views, silhouettes, opt.parts, opt.refine,
-                                    plane)
+            decision = choose_parts(_canonical(x1, plane), points, masks, views, silhouettes, opt.parts, opt.refine,
+                                    plane, concavity=gate.concavity)
             parts_info = decision.info
             t["parts"] = time.perf_counter() - t0
             if len(decision.parts) > 1:
                 X = decision.parts
+        if X is None and one_opt is not opt.refine:
+            t0 = time.perf_counter()
+            x1, refine_info = refine(x, silhouettes, opt.refine, progress=StepProgress(progress, "refine"),
+                                     plane=plane, calibration=calibration)
+            t["refine"] += time.perf_counter() - t0
+            log_refine(refine_info, time.perf_counter() - t0)
+            if parts_info is not None:
+                parts_info["one_part_refined_in_full"] = True
+        x = x1
     elif opt.parts.count() not in (None, 1):
         raise ShapesilError(f"--parts {opt.parts.parts}: several parts are fitted on the silhouettes; "
                             "it needs the refinement (drop --no-refine)")
