@@ -38,6 +38,7 @@ from stages.formats.viewset import read_views, truth_of, write_views
 from stages.geometry import superquadric as sq
 from stages.geometry.plane import parse_plane, plane_to_list
 from stages.parts import PartsOptions, choose_parts
+from stages.parts_cloud import fit_cloud_parts
 from stages.refine import RefineOptions, log_refine, prepare_view, refine, rest_on_plane
 from stages.segment import SegmentOptions
 from stages.stage_options import option
@@ -402,6 +403,9 @@ def run_fit(cloud_path, output, views_path=None, options=None, overwrite=False, 
         block.update({"method": method, "refine": refine_info,
                       "cost": refine_info["residual_px"]["rms_after"], "cost_units": REFINE_COST_UNITS,
                       "views": rel(viewset.path, Path(output).parent), "warnings": warnings + more})
+    else:  # several parts from the cloud alone (issue 19)
+        x, block = fit_cloud_parts(points, x, kind, meta, block, opt, surface_options=surf, viewpoints=views_used,
+                                   progress=say)
     block["options"] = {"fit": asdict(opt.fit) if kind == "hull" else None, "surface": asdict(surf),
                         "refine": asdict(opt.refine) if viewset is not None else None}
     block["support_plane"] = None if plane is None else plane_to_list(plane)
