@@ -64,7 +64,7 @@ from stages.parts import PartsDecision, PartsOptions, VoxelHull, bic, hull_conca
 log = logging.getLogger("shapesil")
 
 REASSIGN_ROUNDS = 1          # point reassignments (and refits) after the pieces' first fits
-SAMPLE = 2000                # cleaned points that score a surface cloud's parts (seeded subsample)
+SAMPLE = 1200                # cleaned points that score a surface cloud's parts (seeded subsample)
 NEIGHBOURS = 8               # neighbours of the isolation test
 ISOLATION = 2.5              # a point whose k-th neighbour is this many times further than typical is a stray
 MIN_PART_FRACTION = 0.03     # a part keeps at least this fraction of the points (and 20), else it is dropped
@@ -142,20 +142,24 @@ def _hull_disagreement(X, hull, centres):
 
 def clean_sample(points, n=SAMPLE, seed=0, k=12):
     """The cloud a surface cloud's parts are scored on: a seeded subsample of up to ``n`` points without
-    the isolated ones (strays). Returns (S (M, 3), neighbours (M, k) indices into S, the median distance
-    to the nearest neighbour, the noise: the median smallest principal spread of the neighbourhoods)."""
+    the isolated ones (strays: their ``NEIGHBOURS``-th neighbour ``ISOLATION`` times further than typical).
+    Returns (S (M, 3), neighbours (M, k) indices into S, the median distance to the nearest neighbour,
+    the noise: the median smallest principal spread of the neighbourhoods)."""
     P = np.asarray(points, float)
     S = P if len(P) <= n else P[np.sort(np.random.default_rng(seed).choice(len(P), n, replace=False))]
-    kk = min(NEIGHBOURS, len(S) - 1)
-    dist = cKDTree(S).query(S, kk + 1)[0]
-    keep = dist[:, -1] <= ISOLATION * np.median(dist[:, -1])
-    if keep.sum() >= 20:
-        S = S[keep]
     k = min(k, len(S) - 1)
     dist, nb = cKDTree(S).query(S, k + 1)
-    Q = S[nb] - S[nb].mean(axis=1, keepdims=True)
+    rk = dist[:, min(NEIGHBOURS, k)]
+    keep = rk <= ISOLATION * np.median(rk)
+    if keep.sum() < 20:
+        keep[:] = True
+    Q = S[nb[keep]] - S[nb[keep]].mean(axis=1, keepdims=True)
     vals = np.linalg.eigvalsh(np.einsum("mki,mkj->mij", Q, Q) / (k + 1))
-    return S, nb[:, 1:], float(np.median(dist[:, 1])), float(math.sqrt(max(np.median(vals[:, 0]), 1e-24)))
+    # the kept points' neighbours, renumbered among the kept (a stray neighbour stands for its point itself)
+    new = np.cumsum(keep) - 1
+    own = np.arange(len(S))[keep]
+    nbk = np.where(keep[nb[keep, 1:]], new[nb[keep, 1:]], new[own][:, None])
+    return (S[keep], nbk, float(np.median(dist[keep, 1])), float(math.sqrt(max(np.median(vals[:, 0]), 1e-24))))
 
 
 def unexplained(d, tau, nb):
@@ -225,9 +229,10 @@ def surface_pieces(S, tau, max_parts, forced=False):
 
 # --- parts from pieces ---------------------------------------------------------------------------------
 
-def fit_assigned(points, labels, fit_one, rounds=REASSIGN_ROUNDS):
+def fit_assigned(points, labels, fit_one, rounds=REASSIGN_ROUNDS, keep=False):
     """Fit one part to each label's points, then reassign every point to the nearest part and refit,
-    ``rounds`` times. Returns ((K, 11) parts, (N,) labels, fits made)."""
+    ``rounds`` times; with ``keep`` (a forced count) a reassignment that would leave a part too few
+    points is not made. Returns ((K, 11) parts, (N,) labels, fits made)."""
     P = np.asarray(points, float)
     min_points = max(20, int(MIN_PART_FRACTION * len(P)))
     X, fits = None, 0
@@ -245,7 +250,7 @@ def fit_assigned(points, labels, fit_one, rounds=REASSIGN_ROUNDS):
         if r == rounds or len(X) == 1:
             break
         new = union_distance(X, P)[1]
-        if r and np.array_equal(new, labels):
+        if (r and np.array_equal(new, labels)) or (keep and np.bincount(new, minlength=len(X)).min() < min_points):
             break
         labels = new
     return X, union_distance(X, P)[1], fits
@@ -352,7 +357,7 @@ def choose_cloud_parts(points, x1, kind, fit_one, options=None, progress=None, c
         start = partitions[k - 1] if k - 1 < len(partitions) else None
         if start is None:
             break
-        X, _, n_fit = fit_assigned(P, labels_of(start), fit_one)
+        X, _, n_fit = fit_assigned(P, labels_of(start), fit_one, keep=bool(forced))
         fits += n_fit
         ek = disagree(X)
         bk = _robust_bic(union_distance(X, S)[0], scale, len(X))
