@@ -22,6 +22,7 @@ from stages.carve import CarveOptions, carve_outlines, prepare_outlines
 from stages.evaluate import evaluate_params
 from stages.fit import fit_points
 from stages.fit_surface import fit_surface_points
+from stages.formats.fileformats import read_cloud
 from stages.formats.solid_file import solid_from_dict
 from stages.formats.viewset import View, ViewSet
 from stages.geometry import superquadric as sq
@@ -77,7 +78,9 @@ def suite_surface(seed, family, views=2, outliers=0.0, solid=None):
     return depth_cloud(solid, cams, 20000, 0.001, outliers, rng=rng)
 
 
-L_SURFACE_BOUND, MUG_SURFACE_BOUND = 0.0, 0.0
+# measured: an L (two 4 x 4 x 15 cm bars) from three depth views, one part 0.169 -> 2 parts 0.908; a mug from
+# two, 0.955 -> 2 parts 0.969
+L_SURFACE_BOUND, MUG_SURFACE_BOUND = 0.90, 0.96
 
 
 def iou(X, solid):
@@ -207,9 +210,10 @@ def test_parts_1_is_todays_fit_and_parts_3_forces_three(tmp_path):
     r = runner.invoke(cli, ["fit", str(tmp_path / "mug.ply"), "--parts", "1", "-o", str(tmp_path / "one.json")])
     assert r.exit_code == 0, r.output
     doc = json.loads((tmp_path / "one.json").read_text())
-    x, _ = fit_surface_points(cloud.points, cloud.viewpoints)   # today's one superquadric, directly
+    points, _, viewpoints = read_cloud(tmp_path / "mug.ply")
+    x, _ = fit_surface_points(points, viewpoints)   # today's one superquadric, directly on what fit reads
     assert len(doc["parts"]) == 1 and "parts" not in doc["fit"]
-    assert sq.params_to_vector(doc["parts"][0]["params"]) == pytest.approx(sq.canonical(x), abs=1e-12)
+    assert sq.params_to_vector(doc["parts"][0]["params"]) == pytest.approx(sq.canonical(x), rel=0, abs=1e-15)
     r = runner.invoke(cli, ["fit", str(tmp_path / "mug.ply"), "--parts", "3", "-o", str(tmp_path / "three.json")])
     assert r.exit_code == 0, r.output
     doc = json.loads((tmp_path / "three.json").read_text())
