@@ -48,13 +48,17 @@ def fit(cloud, output, viewpoints, support_plane, views, overwrite, fit_options,
     (--viewpoint, or the PLY's viewpoint comments) and the smallest solid that
     agrees with them. --cloud hull|surface overrides the choice, which the output
     records. With --views, refine all 11 parameters against the views'
-    silhouettes (the refine options apply then). Prints the parameters as JSON.
+    silhouettes (the refine options apply then); --parts auto|N then chooses the
+    parts on the silhouettes, without --views on the cloud alone (a concave cloud
+    is cut into pieces, each fitted by its kind's fit; fit.parts in the output
+    says what was tried and why). Prints the parameters as JSON.
 
     \b
     Examples:
       shapesil fit out/cloud.ply -o out/thesis.json
       shapesil fit out/cloud.ply --views sample_data/box/views.json -o out/superquadric.json
       shapesil fit depth.ply --viewpoint 0.9,0.1,0.6 --support-plane 0,0,1,0 -o object.json
+      shapesil fit mug.ply --parts auto -o mug.json
     """
     opt = ReconstructOptions(fit=fit_options, refine=refine_options, parts=parts_options)
     doc = run_fit(cloud, output, views, opt, overwrite, surface=surface_options, viewpoints=viewpoints,

@@ -13,10 +13,14 @@ views only the points can decide. The chain, for both kinds of cloud
    unexplained (farther than ``tau`` from its surface, after setting isolated
    points aside): with fewer, the rule below could never accept a second part.
 2. **Pieces** (EMS hierarchical's "split where one superquadric fits badly").
-   *Hull*: the closed surface is voxelised (``--parts-voxels`` along its longest
-   side, never finer than the points' spacing allows), closed and filled to an
-   occupancy grid, which ``parts.hull_pieces`` cuts into convex pieces exactly as
-   it cuts the silhouettes' visual hull. *Surface*: the cleaned points are split
+   *Hull*: the solid the carved cloud bounds is put on a voxel grid (``--parts-voxels``
+   along its longest side, at most ``CLOUD_VOXELS``): the carve's cloud is star-shaped
+   about its sphere's centre (the PLY header's ``carve.sphere_centre``), so a voxel is
+   inside when it is nearer that centre than the point whose ray is nearest in
+   direction (a carved cloud is too sparse in places for its surface to be closed and
+   filled on a grid). ``parts.hull_pieces`` cuts that solid into convex pieces exactly
+   as it cuts the silhouettes' visual hull; a carved cloud's copies of one point (rays
+   shrunk all the way to the centre) count once. *Surface*: the cleaned points are split
    recursively by the plane (across one of the piece's principal or the grid's
    axes) that leaves the least concavity on its two sides (the points' depth,
    beyond the noise, inside each side's convex hull: a piece one superquadric
@@ -30,8 +34,9 @@ views only the points can decide. The chain, for both kinds of cloud
 4. **Model selection** (the views path's rule, on the cloud's own evidence). The
    disagreement of a set of parts is, for a hull cloud, 1 - IoU of their union
    against the filled occupancy grid, and for a surface cloud the fraction of the
-   cleaned points farther than ``tau`` (3 noise sigmas plus half the working
-   points' spacing) from the union's surface. K parts replace fewer only when the
+   cleaned points farther than ``tau`` (3 noise sigmas plus half the points'
+   spacing) from the union's surface whose neighbours mostly are too (a stray point
+   near the surface is not a missing part). K parts replace fewer only when the
    disagreement falls by at least ``--parts-gain`` of its value *and* by at least
    ``--parts-gain-abs``, and the Bayesian information criterion of the robust
    (soft-L1) point-to-surface distances of the union (11 parameters a part)
@@ -53,17 +58,16 @@ import time
 from dataclasses import asdict
 
 import numpy as np
-from scipy import ndimage
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from stages.errors import ShapesilError
 from stages.fit_surface import distance_terms
 from stages.geometry import superquadric as sq
-from stages.parts import PartsDecision, PartsOptions, VoxelHull, bic, hull_concavity, hull_pieces, moment_superquadric
+from stages.parts import PartsDecision, PartsOptions, VoxelHull, bic, hull_concavity, hull_pieces
 
 log = logging.getLogger("shapesil")
 
-REASSIGN_ROUNDS = 1          # point reassignments (and refits) after the pieces' first fits
+REASSIGN_ROUNDS = 2          # point reassignments (and refits) after the pieces' first fits
 SAMPLE = 1200                # cleaned points that score a surface cloud's parts (seeded subsample)
 NEIGHBOURS = 8               # neighbours of the isolation test
 ISOLATION = 2.5              # a point whose k-th neighbour is this many times further than typical is a stray
@@ -357,7 +361,14 @@ def choose_cloud_parts(points, x1, kind, fit_one, options=None, progress=None, c
         start = partitions[k - 1] if k - 1 < len(partitions) else None
         if start is None:
             break
-        X, _, n_fit = fit_assigned(P, labels_of(start), fit_one, keep=bool(forced))
+        try:
+            X, _, n_fit = fit_assigned(P, labels_of(start), fit_one, keep=bool(forced))
+        except ShapesilError as e:   # a piece too small or too flat for its fit: this count has no candidate
+            tried.append({"pieces": k, "failed": str(e)})
+            if forced:
+                raise ShapesilError(f"--parts {forced}: fitting {k} pieces of the cloud failed: {e}") from None
+            misses += 1
+            continue
         fits += n_fit
         ek = disagree(X)
         bk = _robust_bic(union_distance(X, S)[0], scale, len(X))
@@ -378,13 +389,13 @@ def choose_cloud_parts(points, x1, kind, fit_one, options=None, progress=None, c
             misses += 1
     if forced and len(best[0]) != forced:
         raise ShapesilError(f"--parts {forced}: the cloud gave no {forced} parts (tried up to "
-                            f"{max((t['parts'] for t in tried), default=1)})")
+                            f"{max((t.get('parts', 1) for t in tried), default=1)})")
     n = len(best[0])
     info.update(chosen=n, tried=tried, fits=fits, time_s=time.perf_counter() - t0, **pieces_info,
                 reason="forced" if forced else ("one superquadric explains the cloud as well" if n == 1
                                                 else f"{n} parts agree clearly better"))
     log.info("parts (cloud): %d chosen (%s; tried %s), %.0f ms", n, info["reason"],
-             ", ".join(f"{t['parts']}: {t['disagreement']:.3f}" for t in tried), 1000 * info["time_s"])
+             ", ".join(f"{t['parts']}: {t['disagreement']:.3f}" for t in tried if "parts" in t), 1000 * info["time_s"])
     return PartsDecision(best[0], info)
 
 
