@@ -276,14 +276,21 @@ def choose_cloud_parts(points, x1, kind, fit_one, options=None, progress=None, c
     Parameters
     ----------
     points : (N, 3) float64
-        The cloud (world frame): a carved hull (``kind`` "hull") or surface points ("surface").
+        The cloud (world frame).
     x1 : (11,) float64
         The kind's one-part fit of the whole cloud.
+    kind : str
+        "hull" (a carved cloud: points on the visual hull) or "surface" (points on the object's surface).
     fit_one : callable
         ``fit_one(points) -> (x (11,), info)``: the kind's fitter (the same options as ``x1``'s).
-    options : PartsOptions
+    options : PartsOptions, optional
         --parts, --max-parts, --parts-concavity, --parts-voxels, --parts-split-convexity,
-        --parts-gain, --parts-gain-abs.
+        --parts-gain, --parts-gain-abs (default: the defaults).
+    progress : callable, optional
+        ``progress(message)`` hears of each number of parts tried.
+    centre : (3,) float64, optional
+        A hull cloud's carve centre (the PLY header's ``carve.sphere_centre``); default the
+        middle of the cloud's box.
 
     Returns
     -------
