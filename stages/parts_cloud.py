@@ -370,8 +370,10 @@ def choose_cloud_parts(points, x1, kind, fit_one, options=None, progress=None, c
             break
         try:
             X, _, n_fit = fit_assigned(P, labels_of(start), fit_one, keep=bool(forced))
-        except ShapesilError as e:   # a piece too small or too flat for its fit: this count has no candidate
-            tried.append({"pieces": k, "failed": str(e)})
+        except (ShapesilError, ArithmeticError, np.linalg.LinAlgError) as e:
+            # a piece too small or too odd for its fit (the surface fit's volume term overflows on a blob's
+            # fragment): this count has no candidate
+            tried.append({"pieces": k, "failed": f"{type(e).__name__}: {e}"})
             if forced:
                 raise ShapesilError(f"--parts {forced}: fitting {k} pieces of the cloud failed: {e}") from None
             misses += 1
