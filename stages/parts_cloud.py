@@ -6,7 +6,7 @@ views only the points can decide. The chain, for both kinds of cloud
 
 1. **Gate** (so a one-part object costs next to nothing). A *hull* cloud (carved:
    points on the visual hull, a closed surface) goes on only when its points lie
-   deeper inside their convex hull than ``--parts-concavity`` (``parts.hull_concavity``:
+   deeper inside their convex hull than ``--parts-concavity`` (``parts.hull_concavity``'s measure:
    the visual hull of a convex object is convex). A *surface* cloud (a depth
    camera's points, one-sided or from several viewpoints, noisy, with strays) goes
    on only when the one part leaves at least ``--parts-gain-abs`` of its points
@@ -63,7 +63,7 @@ from scipy.spatial import ConvexHull, QhullError, cKDTree
 from stages.errors import ShapesilError
 from stages.fit_surface import distance_terms
 from stages.geometry import superquadric as sq
-from stages.parts import PartsDecision, PartsOptions, VoxelHull, bic, hull_concavity, hull_pieces
+from stages.parts import PartsDecision, PartsOptions, VoxelHull, bic, hull_pieces
 
 log = logging.getLogger("shapesil")
 
@@ -97,6 +97,29 @@ def union_distance(X, points):
 
 def _robust_bic(d, scale, n_parts):
     return bic(np.asarray(d) / max(scale, 1e-300), 11 * n_parts)
+
+
+def cloud_concavity(points, block=256):
+    """``parts.hull_concavity`` of the (N, 3) cloud (the same subsample, hull and percentile), its depths
+    computed in blocks of points: the whole (N, facets) matrix at once costs more in fresh memory than in
+    arithmetic (11 of a 110 ms one-part fit of a 2000-point carved cloud)."""
+    P = np.asarray(points, float)
+    c = P.mean(axis=0)
+    scale = float(np.sqrt(((P - c) ** 2).sum(axis=1).mean()))
+    if len(P) < 5 or scale <= 0:
+        return 0.0
+    S = P if len(P) <= 500 else P[np.random.default_rng(0).choice(len(P), 500, replace=False)]
+    try:
+        hull = ConvexHull(S)
+    except QhullError:
+        return 0.0
+    A, b = np.ascontiguousarray(hull.equations[:, :3].T), hull.equations[:, 3]
+    depth = np.empty(len(P))
+    for i in range(0, len(P), block):
+        M = P[i:i + block] @ A
+        M += b
+        depth[i:i + block] = -M.max(axis=1)
+    return float(np.percentile(np.maximum(depth, 0.0), 95) / scale)
 
 
 # --- the hull cloud: its occupancy grid ----------------------------------------------------------------
@@ -311,7 +334,7 @@ def choose_cloud_parts(points, x1, kind, fit_one, options=None, progress=None, c
     P = np.asarray(points, float)
     max_k = forced or opt.max_parts
     if kind == "hull":
-        info["concavity"] = conc = hull_concavity(P)
+        info["concavity"] = conc = cloud_concavity(P)
         if forced is None and conc < opt.concavity:
             info.update(chosen=1, reason=f"the hull cloud is convex (concavity {conc:.3f} < {opt.concavity:g})",
                         time_s=time.perf_counter() - t0)
