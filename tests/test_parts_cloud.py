@@ -18,11 +18,11 @@ import pytest
 from click.testing import CliRunner
 
 from shapesil_cli.main import cli
-from stages.carve import CarveOptions, carve_outlines, prepare_outlines
+from stages.carve import CarveOptions, carve_outlines, cloud_comment, prepare_outlines
 from stages.evaluate import evaluate_params
 from stages.fit import fit_points
 from stages.fit_surface import fit_surface_points
-from stages.formats.fileformats import read_cloud
+from stages.formats.fileformats import read_cloud, write_ply
 from stages.formats.solid_file import solid_from_dict
 from stages.formats.viewset import View, ViewSet
 from stages.geometry import superquadric as sq
@@ -210,21 +210,32 @@ def test_fit_cli_on_a_depth_cloud_of_a_mug_finds_two_parts(tmp_path):
 
 
 @pytest.mark.slow
-def test_parts_1_is_todays_fit_and_parts_3_forces_three(tmp_path):
+def test_parts_1_is_todays_fit(tmp_path):
     cloud = suite_surface(401, "mug")
     write_depth_ply(tmp_path / "mug.ply", cloud)
-    runner = CliRunner()
-    r = runner.invoke(cli, ["fit", str(tmp_path / "mug.ply"), "--parts", "1", "-o", str(tmp_path / "one.json")])
+    r = CliRunner().invoke(cli, ["fit", str(tmp_path / "mug.ply"), "--parts", "1", "-o", str(tmp_path / "one.json")])
     assert r.exit_code == 0, r.output
     doc = json.loads((tmp_path / "one.json").read_text())
     points, _, viewpoints = read_cloud(tmp_path / "mug.ply")
     x, _ = fit_surface_points(points, viewpoints)   # today's one superquadric, directly on what fit reads
     assert len(doc["parts"]) == 1 and "parts" not in doc["fit"]
     assert sq.params_to_vector(doc["parts"][0]["params"]) == pytest.approx(sq.canonical(x), rel=0, abs=1e-15)
-    r = runner.invoke(cli, ["fit", str(tmp_path / "mug.ply"), "--parts", "3", "-o", str(tmp_path / "three.json")])
+
+
+@pytest.mark.slow
+def test_parts_3_forces_three_even_on_a_box(tmp_path):
+    sc = scene_from_dict(centred_orthogonal(ONE_PART["box"], 0.5, camera=CAMERA))
+    views = ViewSet([View(n, sc.camera, T) for n, T in sc.poses], units="m")
+    outlines, poses, _ = prepare_outlines(views, CarveOptions(), [render_silhouette(sc.solid, sc.camera, T)
+                                                                  for _, T in sc.poses])
+    points, info = carve_outlines(outlines, poses, CarveOptions(), exact=True)
+    write_ply(tmp_path / "box.ply", points, [cloud_comment({**info, "units": "m"})])
+    r = CliRunner().invoke(cli, ["fit", str(tmp_path / "box.ply"), "--parts", "3", "-o", str(tmp_path / "three.json")])
     assert r.exit_code == 0, r.output
     doc = json.loads((tmp_path / "three.json").read_text())
-    assert len(doc["parts"]) == 3 and doc["fit"]["parts"]["reason"] == "forced"
+    block = doc["fit"]["parts"]
+    assert len(doc["parts"]) == 3 and block["reason"] == "forced" and block["cloud_kind"] == "hull"
+    assert block["rule"] == "forced: --parts 3" and "+ 3 parts" in doc["fit"]["method"]
 
 
 def test_a_bad_parts_value_is_a_usage_error(tmp_path):
