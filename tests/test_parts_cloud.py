@@ -4,7 +4,7 @@ Hull clouds are carved by the real carve from the multi-part suite's exact
 silhouettes (five views, the object in the air); surface clouds are the depth
 camera's (stages/sim/depth_camera.py) of the suite's true unions, from two
 viewpoints. The truth is the union solid and the IoU is ``evaluate``'s. Seeds
-400-402 of the suite and 410-412 of the depth families, recorded in
+400-401 of the suite, 402 for the L's depth cameras and 410-412 of the depth families, recorded in
 bench/parts_seeds.md; the bars sit just below what these very runs measured
 (everything is seeded).
 """
