@@ -539,7 +539,8 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
         return PartsDecision(one, info)
     hull = visual_hull(masks, views, points, opt.voxels, plane)
     max_k = forced or opt.max_parts
-    partitions = hull_pieces(hull, max_k, 0.0 if forced else opt.split_convexity)
+    # forced: every piece may be cut (a fill fraction is never above 1.01); auto: only the least convex
+    partitions = hull_pieces(hull, max_k, 1.01 if forced else opt.split_convexity)
     e1 = disagreement(one, masks, views)
     best = (one, e1, bic(outline_residuals(one, silhouettes), 11))
     tried = [{"parts": 1, "disagreement": e1, "bic": best[2]}]

@@ -37,3 +37,17 @@ def sample_capture(tmp_path):
     dst = tmp_path / "box"
     shutil.copytree(PROJECT / "sample_data" / "box", dst)
     return dst
+
+
+# SHAPESIL_TEST_TIMES=FILE: each test's CPU and wall seconds (set-up, call and tear-down; a shared
+# fixture is charged to the first test that asks for it), appended as the suite runs, so that the slow
+# tests can be found on a busy machine (CPU time) and from a run that was stopped
+if os.environ.get("SHAPESIL_TEST_TIMES"):
+    import time as _time
+
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_runtest_protocol(item, nextitem):
+        c0, t0 = _time.process_time(), _time.perf_counter()
+        yield
+        with open(os.environ["SHAPESIL_TEST_TIMES"], "a") as f:
+            f.write(f"{_time.process_time() - c0:.2f}\t{_time.perf_counter() - t0:.2f}\t{item.nodeid}\n")
