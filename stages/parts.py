@@ -205,9 +205,15 @@ def _filled_fraction(idx):
     if len(edge) > 4000:
         edge = edge[np.random.default_rng(0).choice(len(edge), 4000, replace=False)]
     try:
-        h = ConvexHull((edge[:, None, :] + _CORNERS[None]).reshape(-1, 3))
-    except QhullError:
-        return 1.0
+        # hull(centres + cube) = hull(vertices of hull(centres) + cube corners): the same volume from
+        # far fewer points than every edge voxel's eight corners
+        vert = edge[ConvexHull(edge).vertices]
+        h = ConvexHull((vert[:, None, :] + _CORNERS[None]).reshape(-1, 3))
+    except QhullError:  # the centres are flat (one voxel thick): the corners still span a volume
+        try:
+            h = ConvexHull((edge[:, None, :] + _CORNERS[None]).reshape(-1, 3))
+        except QhullError:
+            return 1.0
     return float(min(1.0, len(idx) / h.volume))
 
 
@@ -239,19 +245,18 @@ def _best_cut(idx, shape, min_voxels):
     return None if best is None else best[1]
 
 
-def hull_pieces(hull, max_parts, split_convexity):
-    """Candidate partitions of the hull's voxels: a list whose entry K-1 (when present)
-    is a list of K (M_k, 3) voxel index arrays."""
+def iter_hull_pieces(hull, max_parts, split_convexity):
+    """The partitions of the hull's voxels as the cuts make them, lazily: (K, list of K (M_k, 3)
+    voxel index arrays) for K increasing, first the connected pieces, then one more cut each
+    (the least convex piece filling under ``split_convexity`` of its hull), up to ``max_parts``."""
     shape = hull.occupied.shape
-    total = int(hull.occupied.sum())
-    if total == 0:
-        return []
-    min_voxels = max(8, int(0.01 * total))
+    if int(hull.occupied.sum()) == 0:
+        return
+    min_voxels = max(8, int(0.01 * int(hull.occupied.sum())))
     pieces = _components(np.argwhere(hull.occupied), shape, min_voxels)
     pieces.sort(key=len, reverse=True)
-    out = {}
     if len(pieces) <= max_parts:
-        out[len(pieces)] = list(pieces)
+        yield len(pieces), list(pieces)
     while len(pieces) < max_parts:
         fill = [_filled_fraction(p) for p in pieces]
         order = sorted(range(len(pieces)), key=lambda i: -len(pieces[i]) * (1 / fill[i] - 1))
@@ -265,10 +270,38 @@ def hull_pieces(hull, max_parts, split_convexity):
                 break
             cut = None
         if cut is None:
-            break
+            return
         pieces.sort(key=len, reverse=True)
         if len(pieces) <= max_parts:
-            out.setdefault(len(pieces), list(pieces))
+            yield len(pieces), list(pieces)
+
+
+class HullPartitions:
+    """``iter_hull_pieces`` asked for one number of parts at a time: a cut is made only when a
+    number of parts needs it (the search over K usually stops long before ``max_parts``)."""
+
+    def __init__(self, hull, max_parts, split_convexity):
+        self._gen = iter_hull_pieces(hull, max_parts, split_convexity)
+        self._made, self._top = {}, 0
+
+    def get(self, k):
+        """The partition into k pieces, or None when the cuts pass k or stop before it."""
+        while self._top < k:
+            try:
+                n, pieces = next(self._gen)
+            except StopIteration:
+                break
+            self._made.setdefault(n, pieces)
+            self._top = max(self._top, n)
+        return self._made.get(k)
+
+
+def hull_pieces(hull, max_parts, split_convexity):
+    """Candidate partitions of the hull's voxels: a list whose entry K-1 (when present)
+    is a list of K (M_k, 3) voxel index arrays."""
+    out = {}
+    for n, pieces in iter_hull_pieces(hull, max_parts, split_convexity):
+        out.setdefault(n, pieces)
     return [out.get(k) for k in range(1, max(out, default=0) + 1)]
 
 
@@ -313,6 +346,10 @@ class UnionResiduals:
             pl = np.asarray(plane, float)
             self.plane = np.array([*pl[:3], (pl[3] + pl[:3] @ centre) / scale])
         self.cache = (None, None, None)
+        # warm starts for each part's support values (Newton's), as refine.OutlineResiduals keeps them; not
+        # its windowed search for the nearest edges: a union's parts move far enough between evaluations
+        # that the window missed the nearest edge, and the L took a third part
+        self.warm = [None] * self.K
 
     def __call__(self, theta, jac=False):
         if self.cache[0] is not None and np.array_equal(self.cache[0], theta):
@@ -327,7 +364,8 @@ class UnionResiduals:
         for j in range(self.K):
             R, dR = local_rotation(self.R0s[j], th[j, 5:8])
             rots.append((R, dR))
-            _, touch, _ = self.P.support(self.vi_poly, self.u_all, th[j], R)
+            h, touch, _ = self.P.support(self.vi_poly, self.u_all, th[j], R, h_start=self.warm[j])
+            self.warm[j] = h if np.all(np.isfinite(h)) else None
             for i, pts in enumerate(self.points):
                 rows = self.vi_pts == i
                 poly = touch[i * self.k:(i + 1) * self.k]
@@ -540,7 +578,7 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
     hull = visual_hull(masks, views, points, opt.voxels, plane)
     max_k = forced or opt.max_parts
     # forced: every piece may be cut (a fill fraction is never above 1.01); auto: only the least convex
-    partitions = hull_pieces(hull, max_k, 1.01 if forced else opt.split_convexity)
+    partitions = HullPartitions(hull, max_k, 1.01 if forced else opt.split_convexity)
     e1 = disagreement(one, masks, views)
     best = (one, e1, bic(outline_residuals(one, silhouettes), 11))
     tried = [{"parts": 1, "disagreement": e1, "bic": best[2]}]
@@ -548,7 +586,7 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
     for k in range(2, max_k + 1):
         if misses >= 2:  # two numbers of parts in a row that did not help: more will not either
             break
-        starts = [("cut", partitions[k - 1] if k - 1 < len(partitions) else None), ("grow", grow_start(last, hull))]
+        starts = [("cut", partitions.get(k)), ("grow", grow_start(last, hull))]
         cands = []
         for how, start in starts:
             if start is None:
