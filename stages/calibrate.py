@@ -48,6 +48,7 @@ from stages.formats.fileformats import (
 from stages.formats.robot_poses import UNITS, read_poses, scale_translation, unit_factor
 from stages.geometry.camera_model import Camera
 from stages.geometry.poses import check_rigid, invert, make_transform
+from stages.geometry.rotations import matrix_from_rotvec, rotvec_from_matrix
 
 log = logging.getLogger("shapesil")
 
@@ -425,9 +426,7 @@ def calibrate_points(object_points, image_points, width, height, dist_model="ful
 
 
 def _rodrigues(rvec):
-    import cv2
-
-    return cv2.Rodrigues(np.asarray(rvec, dtype=float).reshape(3))[0]
+    return matrix_from_rotvec(np.asarray(rvec, dtype=float).reshape(3))
 
 
 def calibrate_intrinsics(detections, board, dist_model="full", min_images=5, max_view_error=None):
@@ -542,9 +541,7 @@ def _rotation_angles(R):
 
 def _rotation_axes(R):
     """(N, 3, 3) -> (N, 3) unit axes (arbitrary where the angle is ~0)."""
-    from scipy.spatial.transform import Rotation
-
-    v = Rotation.from_matrix(R).as_rotvec()
+    v = rotvec_from_matrix(R)
     n = np.linalg.norm(v, axis=1, keepdims=True)
     return v / np.where(n > 0, n, 1.0)
 
@@ -683,15 +680,11 @@ def axxb_error(base_from_flange, camera_from_target, flange_from_camera, mm_per_
 
 
 def _rt(T):
-    from scipy.spatial.transform import Rotation
-
-    return np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]])
+    return np.concatenate([rotvec_from_matrix(T[:3, :3]), T[:3, 3]])
 
 
 def _T(v):
-    from scipy.spatial.transform import Rotation
-
-    return make_transform(Rotation.from_rotvec(v[:3]).as_matrix(), v[3:6])
+    return make_transform(matrix_from_rotvec(v[:3]), v[3:6])
 
 
 def chain_residuals(base_from_flange, flange_from_camera, base_from_target, camera, observations):

@@ -59,6 +59,7 @@ from scipy.special import betaln, digamma
 
 from stages.errors import ShapesilError
 from stages.geometry import superquadric as sq
+from stages.geometry.rotations import matrix_from_rotvec
 from stages.stage_options import option
 
 log = logging.getLogger("shapesil")
@@ -103,15 +104,6 @@ class SurfaceFitOptions:
 
 
 # --- the residual: distance to the surface ---------------------------------------------
-
-def rodrigues(w):
-    """(3, 3) rotation exp([w]x)."""
-    th = math.sqrt(float(w @ w))
-    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    if th < 1e-12:
-        return np.eye(3) + K
-    return np.eye(3) + (math.sin(th) / th) * K + ((1.0 - math.cos(th)) / (th * th)) * (K @ K)
-
 
 def _logaddexp_softmax(a, b):
     """log(e^a + e^b) and the weights e^a / (e^a + e^b), e^b / (e^a + e^b), with one exp and one log1p."""
@@ -339,7 +331,7 @@ class State:
     t: np.ndarray
 
     def step(self, delta, e_min, e_max):
-        return State(self.R @ rodrigues(delta[5:8]), self.la + delta[0:3],
+        return State(self.R @ matrix_from_rotvec(delta[5:8]), self.la + delta[0:3],
                      np.clip(self.e * np.exp(np.clip(delta[3:5], -2.0, 2.0)), e_min, e_max),
                      self.t + delta[8:11])
 

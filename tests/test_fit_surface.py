@@ -25,13 +25,13 @@ from stages.fit_surface import (
     fibonacci_directions,
     fit_surface_points,
     log_volume,
-    rodrigues,
     surface_samples,
 )
 from stages.formats.fileformats import ply_viewpoints, read_cloud, viewpoint_comment, write_ply
 from stages.geometry import superquadric as sq
 from stages.geometry.plane import horizontal
 from stages.geometry.poses import make_transform
+from stages.geometry.rotations import matrix_from_rotvec
 from stages.geometry.solids import Box, Ellipsoid
 from stages.reconstruct import _Progress
 from stages.sim.depth_camera import (
@@ -63,7 +63,7 @@ def iou(x, solid):
 
 # --- the residual and its derivatives ---------------------------------------------------------
 
-STATE = State(rodrigues(np.array([0.3, -0.2, 0.5])), np.log([0.9, 0.6, 1.2]), np.array([0.6, 1.3]),
+STATE = State(matrix_from_rotvec(np.array([0.3, -0.2, 0.5])), np.log([0.9, 0.6, 1.2]), np.array([0.6, 1.3]),
               np.array([0.1, -0.2, 0.05]))
 
 

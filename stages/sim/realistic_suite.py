@@ -37,6 +37,7 @@ import numpy as np
 
 from stages.formats.viewset import View, ViewSet
 from stages.geometry.poses import ORTHO_ELEVATION_DEG, make_transform
+from stages.geometry.rotations import matrix_from_axis_angle
 from stages.sim.scene_suite import random_rotation_deg
 from stages.sim.simulate import render_view, scene_from_dict
 
@@ -127,12 +128,6 @@ def realistic_scene(seed, kind=None, views=3, obj=None):
             "suite": {"seed": int(seed), "kind": kind, "colour": colour, "size_m": size}}
 
 
-def _axis_angle(axis, angle):
-    axis = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
-
-
 def pose_error(world_from_camera, rng, target, angle_deg=POSE_ERROR_DEG, fraction=POSE_ERROR_FRACTION, tail_dof=None):
     """The pose the pipeline is told: turned by ``angle_deg`` about the camera's own centre
     (random axis) and moved by ``fraction`` of its distance to ``target`` (random direction).
@@ -148,7 +143,7 @@ def pose_error(world_from_camera, rng, target, angle_deg=POSE_ERROR_DEG, fractio
         median = float(student_t.ppf(0.75, tail_dof))
         angle_deg *= abs(rng.standard_t(tail_dof)) / median
         fraction *= abs(rng.standard_t(tail_dof)) / median
-    dR = _axis_angle(axis, math.radians(angle_deg))
+    dR = matrix_from_axis_angle(axis, math.radians(angle_deg))
     dt *= fraction * dist / np.linalg.norm(dt)
     return make_transform(dR @ T[:3, :3], T[:3, 3] + dt)
 

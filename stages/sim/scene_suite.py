@@ -17,6 +17,7 @@ import math
 import numpy as np
 
 from stages.geometry.poses import ORTHO_ELEVATION_DEG
+from stages.geometry.rotations import matrix_from_axis_angle
 from stages.sim.simulate import axis_views, orthogonal_views
 
 ROBOT_CENTRE_MM = (880.0, -924.0, 865.0)
@@ -156,12 +157,6 @@ def corrupt_silhouette(mask, rng, noise_px=2.0, blobs=3, hole_px=4, blob_px=(2, 
     return out
 
 
-def _axis_angle(axis, angle):
-    axis = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
-
-
 def perturb_pose(T, rng, angle_deg=0.5, distance_fraction=0.01, focus=None, mode="orbit"):
     """A camera pose that is off by ``angle_deg`` and ``distance_fraction`` of the viewing distance.
 
@@ -178,13 +173,13 @@ def perturb_pose(T, rng, angle_deg=0.5, distance_fraction=0.01, focus=None, mode
     dist = np.linalg.norm(T[:3, 3] - focus)
     ang = math.radians(angle_deg)
     if mode == "rigid":
-        dR = _axis_angle(rng.normal(size=3), ang)
+        dR = matrix_from_axis_angle(rng.normal(size=3), ang)
         dt = rng.normal(size=3)
         dt *= distance_fraction * dist / np.linalg.norm(dt)
         return make_transform(dR @ T[:3, :3], T[:3, 3] + dt)
     view = (focus - T[:3, 3]) / dist
     axis = np.cross(view, rng.normal(size=3))
-    dR = _axis_angle(axis, ang)                      # turn about the focus
+    dR = matrix_from_axis_angle(axis, ang)                      # turn about the focus
     centre = focus + dR @ (T[:3, 3] - focus)
     centre = focus + (centre - focus) * (1 + rng.choice([-1.0, 1.0]) * distance_fraction)
     return make_transform(dR @ T[:3, :3], centre)
