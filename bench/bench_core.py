@@ -86,7 +86,7 @@ def main():
         ev = evaluate_params(x, sc.solid, 1_000_000)
         ev0 = evaluate_params(x0, sc.solid, 1_000_000)
         t4 = time.perf_counter()
-        G, keep, cell = voxel_hull(vs, masks, np.array(info["sphere_centre"]), info["sphere_radius"])
+        G, keep, cell = voxel_hull(vs, masks, info.sphere_centre, info.sphere_radius)
         t_vox = time.perf_counter() - t4
         truth_in = sc.solid.contains(G)
         vox_iou = np.count_nonzero(truth_in & keep) / np.count_nonzero(truth_in | keep)
@@ -123,8 +123,8 @@ def noisy_masks(seeds):
             sups = [prepare_view(m, v.camera, v.world_from_camera, v.name) for m, v in zip(masks, vs.views)]
             x, rinfo = refine(x0, sups, RefineOptions())
             times.append(time.perf_counter() - t0)
-            starts.append(len(rinfo["starts_refined"]))
-            twice += bool(rinfo["searched_twice"])
+            starts.append(len(rinfo.starts_refined))
+            twice += bool(rinfo.searched_twice)
             ious.append(evaluate_params(x, sc.solid, 300_000)["iou"])
     t = np.array(times)
     print(f"\nspoilt silhouettes (+-2 px noise, specks, a hole), {len(t)} runs: refine median {1e3 * np.median(t):.0f} ms "

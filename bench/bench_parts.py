@@ -262,8 +262,8 @@ def scene_row(seed, family, condition, views, placement, parts, max_parts, peer,
                cpu_reconstruct=dc, parts=X.tolist())
     row.update(score(X, cap.scene.solid, cells))
     if peer:
-        row["peer_cloud"] = surface_voxels(cap.views, cap.masks, r.carve_info["sphere_centre"],
-                                           r.carve_info["sphere_radius"], seed=seed).tolist()
+        row["peer_cloud"] = surface_voxels(cap.views, cap.masks, r.carve_info.sphere_centre,
+                                           r.carve_info.sphere_radius, seed=seed).tolist()
     return row
 
 

@@ -88,7 +88,7 @@ def accuracy_seed(seed, exact_poses=True, views=3, pose_error="prior"):
     row.update({"seed": seed, "camera_turns_deg": turns, "kind": cap.doc["suite"]["kind"], "colour": cap.doc["suite"]["colour"],
                 "confidence": r.quality["confidence"], "sil_iou_min": sil_iou, "t_render": t_render, "t_segment": t_seg,
                 "t_reconstruct": t_rec, "t_refine": r.timings.get("refine", 0.0),
-                "start": r.refine_info["start"] + (" [dogbox]" if r.refine_info.get("solver") == "dogbox" else "")})
+                "start": r.refine_info.start + (" [dogbox]" if r.refine_info.solver == "dogbox" else "")})
     if exact_poses:
         r0 = reconstruct_viewset(cap.true_views, ReconstructOptions(), masks=masks)
         row["iou_exact_poses"] = rs.accuracy_row(r0.params, cap.scene.solid)["iou"]

@@ -269,7 +269,7 @@ def hull_cloud(points, path):
     opt = CarveOptions(points=points)
     outlines, poses, _ = prepare_outlines(vs, opt, masks)
     pts, info = carve_outlines(outlines, poses, opt)
-    write_ply(path, pts, [cloud_comment({**info, "units": sc.units})])
+    write_ply(path, pts, [cloud_comment(info, sc.units)])
     return sc.solid, pts
 
 

@@ -31,6 +31,6 @@ def carve(views, output, support_plane, overwrite, carve_options):
     """
     info = run_carve(views, output, carve_options, overwrite, support_plane=support_plane,
                      progress=progress_printer("carve"))
-    for w in info["warnings"]:
+    for w in info.warnings:
         warn(w)
     click.echo(output)

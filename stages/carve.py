@@ -104,6 +104,57 @@ class Outline:
 PROGRESS_AFTER_S = 1.0   # a step reports its progress once it has run this long
 
 
+@dataclass
+class CarveInfo:
+    """What ``carve_outlines`` did: the bounding sphere, the tolerances in force, which views
+    touched the border, and warnings (a list of sentences) for whoever reports them; through
+    ``to_json`` the cloud.ply header's and the superquadric file's ``carve`` record."""
+
+    sphere_centre: np.ndarray          # (3,) world frame
+    sphere_radius: float
+    sphere_growths: int
+    view_radii: list                   # each view's silhouette radius about the centre (world units)
+    unshrunk_points: int               # rays inside every silhouette out to the sphere
+    extreme_rays: int
+    tolerance_px: float
+    misses: int
+    extremes: int
+    silhouettes: str
+    support_plane: np.ndarray | None   # (4,)
+    views: list                        # view names
+    border_views: list                 # the views whose silhouette touches the image border
+    options: CarveOptions
+    warnings: list
+    units: str | None = None           # carve_viewset: the view set's units
+    time_s: dict | None = None         # carve_viewset: seconds per step
+
+    def to_json(self, warnings=True):
+        """The JSON record (``warnings=False``: without the warnings, when they are reported elsewhere)."""
+        out = {
+            "sphere_centre": self.sphere_centre.tolist(),
+            "sphere_radius": self.sphere_radius,
+            "sphere_growths": self.sphere_growths,
+            "view_radii": list(self.view_radii),
+            "unshrunk_points": self.unshrunk_points,
+            "extreme_rays": self.extreme_rays,
+            "tolerance_px": self.tolerance_px,
+            "misses": self.misses,
+            "extremes": self.extremes,
+            "silhouettes": self.silhouettes,
+            "support_plane": None if self.support_plane is None else [float(v) for v in self.support_plane],
+            "views": list(self.views),
+            "border_views": list(self.border_views),
+            "options": asdict(self.options),
+        }
+        if warnings:
+            out["warnings"] = list(self.warnings)
+        if self.units is not None:
+            out["units"] = self.units
+        if self.time_s is not None:
+            out["time_s"] = dict(self.time_s)
+        return out
+
+
 class StepProgress:
     """Forwards a step's progress (i, n, label) to ``callback(step, i, n, label)`` once the
     step has run for ``after`` seconds (default PROGRESS_AFTER_S): long steps show
@@ -367,7 +418,7 @@ def _extreme_rays(dirs, ext, count, spacing):
 
 
 def carve_outlines(outlines, poses, options=None, plane=None, tolerance_px=None, progress=None, exact=False):
-    """The carve itself, on prepared outlines: returns (points (N, 3), info dict).
+    """The carve itself, on prepared outlines: returns (points (N, 3), CarveInfo).
 
     ``plane`` ((4,) [nx, ny, nz, d], the object on the +n side) cuts every ray
     at the plane; ``tolerance_px`` (default: ``options.tolerance_px``, else what
@@ -382,13 +433,51 @@ def carve_outlines(outlines, poses, options=None, plane=None, tolerance_px=None,
     opt = options or CarveOptions()
     if len(outlines) < 2:
         raise ShapesilError(f"carving needs at least two views with silhouettes, got {len(outlines)}")
+    tol, misses, extremes = carve_settings(opt, len(outlines), tolerance_px, exact)
+    centre, radius, radii, origins, cap = carve_sphere(outlines, poses, opt, plane)
+    cams = [invert(T) for T in poses]
+    tables = view_tables(outlines, cams, centre, opt.polar_bins, tol)
+    n_main, per_round = extreme_budget(opt.points, extremes)
+    dirs = fibonacci_sphere(n_main)
+    limit = plane_limit(centre, dirs, plane) if plane is not None else None
+    radius, growth, ext, open_, unbounded = _grow_sphere(dirs, radius, cap, tables, cams, misses, limit, opt,
+                                                         progress, [o.name for o in outlines])
+    dirs, ext, limit, added = _add_extreme_rays(dirs, ext, open_, limit, centre, radius, tables, cams, misses,
+                                                plane, extremes, per_round)
+    if limit is not None:
+        ext = np.minimum(ext, limit)
+    warnings = []
+    if unbounded:
+        at_cameras = radius >= 0.9 * float(np.min(np.linalg.norm(origins - centre, axis=1))) - 1e-12
+        warnings.append(f"{unbounded} of {n_main} rays lie inside every view's silhouette out to {radius:.4g} "
+                        f"from the centre: the views leave the hull open in some direction (too few or too similar "
+                        f"views{'' if plane is None else ', and the support plane does not close it'}); it is cut "
+                        f"there at {'the cameras' if at_cameras else f'{opt.depth_prior:g} times the largest silhouette radius'}")
+    points = centre + ext[:, None] * dirs
+    info = CarveInfo(
+        sphere_centre=np.array(centre, float), sphere_radius=float(radius), sphere_growths=growth, view_radii=radii,
+        unshrunk_points=unbounded, extreme_rays=int(added), tolerance_px=float(tol), misses=int(misses),
+        extremes=int(extremes), silhouettes="given: carved tight" if exact else "segmented: carved with tolerance",
+        support_plane=None if plane is None else np.array(plane, float), views=[o.name for o in outlines],
+        border_views=[o.name for o in outlines if o.touches_border], options=opt, warnings=warnings)
+    return points, info
+
+
+def carve_settings(opt, n_views, tolerance_px=None, exact=False):
+    """(tolerance px, views that may miss, extreme-ray rounds) in force: the options', else what
+    ``carve_outlines`` says of given (exact) and segmented silhouettes."""
     tol = opt.tolerance_px if opt.tolerance_px is not None else (
         tolerance_px if tolerance_px is not None else (0.0 if exact else 1.0))
-    misses = opt.misses if opt.misses is not None else (0 if exact else default_misses(len(outlines)))
-    misses = min(misses, len(outlines) - 2)  # two views always have to agree
+    misses = opt.misses if opt.misses is not None else (0 if exact else default_misses(n_views))
+    misses = min(misses, n_views - 2)  # two views always have to agree
     extremes = opt.extremes if opt.extremes is not None else (0 if exact else 3)
+    return tol, misses, extremes
+
+
+def carve_sphere(outlines, poses, opt, plane=None):
+    """The sphere the rays start from: (centre (3,), radius, each view's radius, camera origins (V, 3),
+    the radius it may grow to: short of every camera and of ``opt.depth_prior`` silhouette radii)."""
     centre, radius, radii = bounding_sphere(outlines, poses, opt.radius_factor)
-    warnings = []
     if plane is not None:
         height = float(plane[:3] @ centre + plane[3])
         if height <= -max(radii):  # far under the plane: the plane is wrong, not the object
@@ -403,13 +492,14 @@ def carve_outlines(outlines, poses, options=None, plane=None, tolerance_px=None,
     cap = min(0.9 * float(np.min(np.linalg.norm(origins - centre, axis=1))), opt.depth_prior * max(radii))
     if radius > cap:
         radius = cap
-    cams = [invert(T) for T in poses]
-    tables = view_tables(outlines, cams, centre, opt.polar_bins, tol)
-    n_main, per_round = extreme_budget(opt.points, extremes)
-    dirs = fibonacci_sphere(n_main)
-    limit = plane_limit(centre, dirs, plane) if plane is not None else None
+    return centre, radius, radii, origins, cap
+
+
+def _grow_sphere(dirs, radius, cap, tables, cams, misses, limit, opt, progress, names):
+    """Shrink the rays; while some stay inside every silhouette (and the plane does not stop them), grow
+    the sphere by half (up to ``cap``, ``opt.max_growth`` times): (radius, growths, extents (N,),
+    open rays (N,) bool, how many)."""
     growth = 0
-    names = [o.name for o in outlines]
     while True:
         S = shrink_factors(dirs, radius, tables, cams, progress, names)
         s = combine(S, misses)
@@ -419,55 +509,36 @@ def carve_outlines(outlines, poses, options=None, plane=None, tolerance_px=None,
             open_ &= limit > radius   # a ray the plane stops is bounded
         unbounded = int(np.sum(open_))
         if unbounded == 0 or growth >= opt.max_growth or radius >= cap * (1 - 1e-9):
-            break
+            return radius, growth, ext, open_, unbounded
         growth += 1
         radius = min(radius * 1.5, cap)
         log.info("carve: %d points were inside every silhouette; sphere radius grown to %.4g", unbounded, radius)
+
+
+def _add_extreme_rays(dirs, ext, open_, limit, centre, radius, tables, cams, misses, plane, extremes, per_round):
+    """Rounds of extra rays about the farthest bounded ones (the tips a uniform sphere misses):
+    (directions, extents, plane limits, how many were added)."""
     added = 0
-    if per_round:
-        spacing = math.sqrt(4 * math.pi / len(dirs))
-        for _ in range(extremes):
-            new = _extreme_rays(dirs, np.where(open_, -np.inf, ext), per_round, spacing)
-            if len(new) == 0:
-                break
-            Sn = shrink_factors(new, radius, tables, cams)
-            sn = combine(Sn, misses)
-            dirs = np.concatenate([dirs, new])
-            ext = np.concatenate([ext, sn * radius])
-            on = sn >= 1.0
-            if plane is not None:
-                ln = plane_limit(centre, new, plane)
-                limit = np.concatenate([limit, ln])
-                on &= ln > radius
-            open_ = np.concatenate([open_, on])
-            added += len(new)
-            spacing *= 0.5
-    if limit is not None:
-        ext = np.minimum(ext, limit)
-    if unbounded:
-        warnings.append(f"{unbounded} of {n_main} rays lie inside every view's silhouette out to {radius:.4g} "
-                        f"from the centre: the views leave the hull open in some direction (too few or too similar "
-                        f"views{'' if plane is None else ', and the support plane does not close it'}); it is cut "
-                        f"there at {'the cameras' if radius >= 0.9 * float(np.min(np.linalg.norm(origins - centre, axis=1))) - 1e-12 else f'{opt.depth_prior:g} times the largest silhouette radius'}")
-    points = centre + ext[:, None] * dirs
-    info = {
-        "sphere_centre": centre.tolist(),
-        "sphere_radius": float(radius),
-        "sphere_growths": growth,
-        "view_radii": radii,
-        "unshrunk_points": unbounded,
-        "extreme_rays": int(added),
-        "tolerance_px": float(tol),
-        "misses": int(misses),
-        "extremes": int(extremes),
-        "silhouettes": "given: carved tight" if exact else "segmented: carved with tolerance",
-        "support_plane": None if plane is None else [float(v) for v in plane],
-        "views": [o.name for o in outlines],
-        "border_views": [o.name for o in outlines if o.touches_border],
-        "options": asdict(opt),
-        "warnings": warnings,
-    }
-    return points, info
+    if not per_round:
+        return dirs, ext, limit, added
+    spacing = math.sqrt(4 * math.pi / len(dirs))
+    for _ in range(extremes):
+        new = _extreme_rays(dirs, np.where(open_, -np.inf, ext), per_round, spacing)
+        if len(new) == 0:
+            break
+        Sn = shrink_factors(new, radius, tables, cams)
+        sn = combine(Sn, misses)
+        dirs = np.concatenate([dirs, new])
+        ext = np.concatenate([ext, sn * radius])
+        on = sn >= 1.0
+        if plane is not None:
+            ln = plane_limit(centre, new, plane)
+            limit = np.concatenate([limit, ln])
+            on &= ln > radius
+        open_ = np.concatenate([open_, on])
+        added += len(new)
+        spacing *= 0.5
+    return dirs, ext, limit, added
 
 
 def prepare_outlines(viewset, options=None, masks=None):
@@ -513,20 +584,23 @@ def carve_viewset(viewset, options=None, masks=None, support_plane=None, progres
     t1 = time.perf_counter()
     plane = support_plane if support_plane is not None else viewset.support_plane
     points, info = carve_outlines(outlines, poses, options, plane=plane, progress=progress, exact=exact)
-    info["warnings"] = warnings + info["warnings"]
-    info["units"] = viewset.units
-    info["time_s"] = {"outlines": t1 - t0, "carve": time.perf_counter() - t1}
+    info.warnings = warnings + info.warnings
+    info.units = viewset.units
+    info.time_s = {"outlines": t1 - t0, "carve": time.perf_counter() - t1}
     return points, info
 
 
-def cloud_comment(info):
-    """The PLY header comment that carries the carve's units and options."""
-    meta = {"format": format_string("cloud"), "units": info.get("units", "m"), "carve": {k: v for k, v in info.items() if k != "units"}}
+def cloud_comment(info, units=None, warnings=True):
+    """The PLY header comment that carries the carve's units (``units``, else the CarveInfo's, else m) and
+    its record (``CarveInfo.to_json(warnings)``)."""
+    carve = info.to_json(warnings)
+    carve.pop("units", None)
+    meta = {"format": format_string("cloud"), "units": units or info.units or "m", "carve": carve}
     return "shapesil " + json.dumps(meta, separators=(",", ":"))
 
 
 def run_carve(views_path, output, options=None, overwrite=False, support_plane=None, progress=None):
-    """File-level entry: views.json -> cloud.ply. Returns the carve info. ``support_plane``
+    """File-level entry: views.json -> cloud.ply. Returns the CarveInfo. ``support_plane``
     ((4,), world frame) overrides views.json's; ``progress(i, n, label)`` is told per step."""
     viewset = read_views(views_path)
     check_output(output, overwrite, inputs=viewset.files(), command="carve", writes=("cloud", (".ply",)))
@@ -541,12 +615,12 @@ def run_carve(views_path, output, options=None, overwrite=False, support_plane=N
 
 def log_carve(info, n, seconds):
     log.info("carve: %d points from %d views (%s), bounding sphere radius %.4g%s, %s: silhouettes grown by %.3g px, "
-             "%d view(s) may disagree%s, %.1f ms", n, len(info["views"]), ", ".join(info["views"]), info["sphere_radius"],
-             f" after {info['sphere_growths']} growth(s)" if info.get("sphere_growths") else "",
-             info.get("silhouettes", "silhouettes"), info.get("tolerance_px", 0.0), info.get("misses", 0),
-             ", cut at the support plane" if info.get("support_plane") else "", 1000 * seconds)
-    log.debug("carve: sphere centre %s, view radii %s, %d points never shrunk", info["sphere_centre"],
-              info.get("view_radii"), info.get("unshrunk_points", 0))
+             "%d view(s) may disagree%s, %.1f ms", n, len(info.views), ", ".join(info.views), info.sphere_radius,
+             f" after {info.sphere_growths} growth(s)" if info.sphere_growths else "",
+             info.silhouettes, info.tolerance_px, info.misses,
+             ", cut at the support plane" if info.support_plane is not None else "", 1000 * seconds)
+    log.debug("carve: sphere centre %s, view radii %s, %d points never shrunk", info.sphere_centre.tolist(),
+              info.view_radii, info.unshrunk_points)
 
 
 # --- several objects in view ----------------------------------------------------------------

@@ -117,11 +117,13 @@ def view_overlap(x, mask, camera, world_from_camera, k=512):
 
 
 def camera_ratio(refine_info):
-    """The largest camera correction over its prior (0 without a refinement or a prior)."""
-    if not refine_info or not refine_info.get("camera_prior"):
+    """The largest camera correction over its prior (0 without a refinement or a prior);
+    ``refine_info`` a ``refine.RefineInfo`` or None."""
+    if not refine_info or not refine_info.camera_prior:
         return 0.0
-    ratios = [c["angle_deg"] / max(refine_info["camera_prior"][name]["rotation_deg"], 1e-9)
-              for name, c in refine_info["camera_corrections"].items() if name in refine_info["camera_prior"]]
+    prior = refine_info.camera_prior
+    ratios = [c.angle_deg / max(prior[name].rotation_deg, 1e-9)
+              for name, c in refine_info.camera_corrections.items() if name in prior]
     return float(max(ratios)) if ratios else 0.0
 
 
@@ -152,10 +154,11 @@ def position_factor(spread):
     return math.erf(IOU_SHIFT_MARGIN / (math.sqrt(2.0) * spread))
 
 
-def position_spread(x, poses, refine_info=None):
+def position_spread(x, poses, camera_prior=None):
     """The standard deviation of sum_i |d_i| / a_i for the position error d the cameras leave.
 
-    Each camera's pose prior (the refinement's, else the default 0.2 deg / 0.2 %)
+    Each camera's pose prior (``camera_prior``: view name -> ``refine.CameraPrior``, the
+    refinement's; else the default 0.2 deg / 0.2 %)
     moves what it sees by sigma_v = sqrt((rotation sigma * distance)^2 + shift
     sigma^2); the object's position per axis is off by about CENTRE_K * RMS(sigma_v)
     (measured on the realistic suite: 0.35-0.45 of it per axis, from the centre
@@ -164,24 +167,24 @@ def position_spread(x, poses, refine_info=None):
     a = np.maximum(np.asarray(x[0:3], float), 1e-12)
     centre = np.asarray(x[8:11], float)
     dists = [float(np.linalg.norm(np.asarray(T)[:3, 3] - centre)) for T in poses]
-    prior = (refine_info or {}).get("camera_prior") or {}
+    prior = camera_prior or {}
     if prior and len(prior) == len(dists):
-        sig = [math.hypot(math.radians(p["rotation_deg"]) * d, p["shift"]) for p, d in zip(prior.values(), dists)]
+        sig = [math.hypot(math.radians(p.rotation_deg) * d, p.shift) for p, d in zip(prior.values(), dists)]
     else:
         deg, fraction = DEFAULT_POSE_SIGMA
         sig = [d * math.hypot(math.radians(deg), fraction) for d in dists]
     return float(CENTRE_K * math.sqrt(np.mean(np.square(sig))) * math.sqrt(np.sum(1.0 / a ** 2)))
 
 
-def union_position_spread(X, poses, refine_info=None):
+def union_position_spread(X, poses, camera_prior=None):
     """``position_spread`` of the union of the (K, 11) parts: shifting the union by d loses
     about sum_k (V_k / V) sum_i |d_i| / a_ki of its IoU, so the parts' spreads weighted by
     their volumes (one part: its own spread)."""
     X = as_parts(X)
     if len(X) == 1:
-        return position_spread(X[0], poses, refine_info)
+        return position_spread(X[0], poses, camera_prior)
     w = np.array([sq.volume_of(x) for x in X])
-    return float(sum(wk * position_spread(x, poses, refine_info) for wk, x in zip(w / w.sum(), X)))
+    return float(sum(wk * position_spread(x, poses, camera_prior) for wk, x in zip(w / w.sum(), X)))
 
 
 def union_centre(X):
@@ -196,7 +199,8 @@ def union_centre(X):
 
 def quality_block(x, masks, views, poses=None, refine_info=None):
     """The quality block for parameters x (11,), or several parts (K, 11), against the views'
-    silhouettes (seen from ``poses``, default the views' own: the refinement's corrected ones).
+    silhouettes (seen from ``poses``, default the views' own: the refinement's corrected ones);
+    ``refine_info`` the ``refine.RefineInfo`` (its camera corrections and priors), or None.
 
     Several parts: each view's agreement is the union's projection's, the coverage is seen
     from ``union_centre``, the position spread is ``union_position_spread``; the logistic
@@ -214,7 +218,7 @@ def quality_block(x, masks, views, poses=None, refine_info=None):
         "camera_correction_ratio": camera_ratio(refine_info),
         "views": len(views),
         "view_coverage": coverage,
-        "position_spread": union_position_spread(x, poses, refine_info),
+        "position_spread": union_position_spread(x, poses, refine_info.camera_prior if refine_info else None),
     }
     return {
         "view_iou": iou,

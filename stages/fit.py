@@ -207,18 +207,7 @@ def fit_points(points, options=None, progress=None):
     """
     opt = options or FitOptions()
     t0 = time.perf_counter()
-    P0 = np.asarray(points, dtype=float)
-    if len(P0) < 20:
-        raise ShapesilError(f"fitting needs at least 20 points, got {len(P0)}")
-    if not np.all(np.isfinite(P0)):
-        raise ShapesilError("the point cloud contains NaN or infinite coordinates")
-    n_given = len(P0)
-    subsampled = None
-    if n_given > opt.max_points:
-        P0 = P0[np.sort(np.random.default_rng(1).choice(n_given, opt.max_points, replace=False))]
-        subsampled = {"from": n_given, "to": int(opt.max_points), "rule": "uniform at random, seeded"}
-        if progress:
-            progress(f"subsampled {n_given} points to {opt.max_points}")
+    P0, n_given, subsampled = _cloud_to_fit(points, opt, progress)
     centre = P0.mean(axis=0)
     scale = float(np.sqrt(((P0 - centre) ** 2).sum(axis=1).mean()))
     if scale <= 0:
@@ -226,34 +215,13 @@ def fit_points(points, options=None, progress=None):
     P = (P0 - centre) / scale
     rng = np.random.default_rng(0)
     sub = P[rng.choice(len(P), size=min(opt.subsample, len(P)), replace=False)]
-
-    starts = initial_guesses(P)
-    trials = []
-    iters = 0
-    for R0, th in starts:
-        r = _optimise(sub, R0, th, opt, max_iter=opt.trial_iterations)
-        iters += r.nit
-        trials.append((r.fun, R0, r.x))
-        if progress:
-            progress(f"axis choice {len(trials)}/{len(starts)} tried")
-    trials.sort(key=lambda t: t[0])
+    trials, iters = _axis_trials(P, sub, opt, progress)
     best_cost, R0, th = trials[0]
     res = _optimise(P, R0, th, opt)
     iters += res.nit
+    res, R0, restarts, more = _square_restart(P, R0, res, opt)
+    iters += more
     R, theta = _to_params(R0, res.x)
-    restarts = []
-    if theta[4] >= opt.e_max - 1e-3:  # diamond cross-section: try the square rotated by 45 degrees
-        alt = theta.copy()
-        alt[0] = alt[1] = 0.5 * (theta[0] + theta[1]) / math.sqrt(2)
-        alt[4] = 0.5
-        alt[5:8] = 0.0
-        R45 = R @ rot_z(math.pi / 4)
-        r2 = _optimise(P, R45, alt, opt)
-        iters += r2.nit
-        restarts.append({"kind": "e2 at bound: square rotated 45 deg", "cost": float(r2.fun), "better": bool(r2.fun < res.fun)})
-        if r2.fun < res.fun:
-            res, R0 = r2, R45
-            R, theta = _to_params(R0, res.x)
     x = sq.from_pose(theta[0:3] * scale, theta[3:5], R, theta[8:11] * scale + centre)
     saturated = [name for name, val in (("e1", x[3]), ("e2", x[4])) if val <= opt.e_min + 1e-4 or val >= opt.e_max - 1e-4]
     info = {
@@ -273,6 +241,59 @@ def fit_points(points, options=None, progress=None):
         "options": asdict(opt),
     }
     return x, info
+
+
+def _cloud_to_fit(points, opt, progress=None):
+    """The checked cloud, subsampled (seeded) to ``opt.max_points``: ((N, 3), points given, the
+    subsampling's record or None)."""
+    P0 = np.asarray(points, dtype=float)
+    if len(P0) < 20:
+        raise ShapesilError(f"fitting needs at least 20 points, got {len(P0)}")
+    if not np.all(np.isfinite(P0)):
+        raise ShapesilError("the point cloud contains NaN or infinite coordinates")
+    n_given = len(P0)
+    subsampled = None
+    if n_given > opt.max_points:
+        P0 = P0[np.sort(np.random.default_rng(1).choice(n_given, opt.max_points, replace=False))]
+        subsampled = {"from": n_given, "to": int(opt.max_points), "rule": "uniform at random, seeded"}
+        if progress:
+            progress(f"subsampled {n_given} points to {opt.max_points}")
+    return P0, n_given, subsampled
+
+
+def _axis_trials(P, sub, opt, progress=None):
+    """Each axis choice of cloud ``P`` fitted briefly on its subsample ``sub``: ([(cost, R0, theta)] lowest
+    cost first, iterations)."""
+    starts = initial_guesses(P)
+    trials = []
+    iters = 0
+    for R0, th in starts:
+        r = _optimise(sub, R0, th, opt, max_iter=opt.trial_iterations)
+        iters += r.nit
+        trials.append((r.fun, R0, r.x))
+        if progress:
+            progress(f"axis choice {len(trials)}/{len(starts)} tried")
+    trials.sort(key=lambda t: t[0])
+    return trials, iters
+
+
+def _square_restart(P, R0, res, opt):
+    """e2 at its upper bound (a diamond cross-section): try the square rotated by 45 degrees and keep the
+    better: (result, its R0, the restarts' records, iterations)."""
+    restarts = []
+    R, theta = _to_params(R0, res.x)
+    if theta[4] < opt.e_max - 1e-3:
+        return res, R0, restarts, 0
+    alt = theta.copy()
+    alt[0] = alt[1] = 0.5 * (theta[0] + theta[1]) / math.sqrt(2)
+    alt[4] = 0.5
+    alt[5:8] = 0.0
+    R45 = R @ rot_z(math.pi / 4)
+    r2 = _optimise(P, R45, alt, opt)
+    restarts.append({"kind": "e2 at bound: square rotated 45 deg", "cost": float(r2.fun), "better": bool(r2.fun < res.fun)})
+    if r2.fun < res.fun:
+        return r2, R45, restarts, r2.nit
+    return res, R0, restarts, r2.nit
 
 
 def log_fit(info, x, seconds):

@@ -71,6 +71,7 @@ from stages.formats.superquadric_file import as_parts, largest_part, read_superq
 from stages.geometry import superquadric as sq
 from stages.geometry.plane import parse_plane
 from stages.geometry.poses import invert, make_transform
+from stages.geometry.rotations import matrix_from_rotvec
 from stages.stage_options import option
 
 log = logging.getLogger("shapesil")
@@ -247,17 +248,6 @@ def closing_directions(step_deg=22.5):
     return np.array(dirs)
 
 
-def rotations_from_vectors(w):
-    """(M, 3, 3) rotations from (M, 3) rotation vectors (Rodrigues)."""
-    th = np.linalg.norm(w, axis=1)
-    k = w / np.maximum(th, 1e-300)[:, None]
-    K = np.zeros((len(w), 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
-    s, c = np.sin(th)[:, None, None], np.cos(th)[:, None, None]
-    return np.eye(3) + s * K + (1 - c) * K @ K
-
-
 @dataclass
 class Candidates:
     R: np.ndarray          # (N, 3, 3) world_from_grasp rotations
@@ -330,8 +320,29 @@ def make_candidates(x, g, plane, opt, units_m):
     a, e = x[0:3], np.minimum(x[3:5], E_MAX)
     R_sq, centre = sq.rotation(x), x[8:11]
     rejected = {}
+    cl, width_c, narrowest = _closing_chords(a, e, g, opt, units_m, rejected)
+    if cl is None:
+        return None, rejected, narrowest
+    R, z, y, wc, opening, hz = _approach_frames(cl, width_c, R_sq, a, e, plane, g, opt, units_m)
+    back = opt.approach_distance * units_m
+    variants = _depth_variants(g, plane, R, z, centre, opening, wc, hz, back, opt.margin * units_m, units_m)
+    rejected["no depth clears the palm and the support plane"] = int((~np.any([v[1] for v in variants], axis=0)).sum())
+    sel = np.concatenate([np.flatnonzero(v[1]) for v in variants])
+    depth = np.concatenate([v[0][v[1]] for v in variants])
+    R, z, y, opening, wc, hz = R[sel], z[sel], y[sel], opening[sel], wc[sel], hz[sel]
+    bite = hz + depth
+    if not len(z):
+        return None, rejected, narrowest
+    t = centre + depth[:, None] * z
+    cand = _contact_checks(a, e, R_sq, centre, g, plane, R, t, y, opening, bite, depth, back, opt, units_m,
+                           rejected)
+    return cand, rejected, narrowest
+
+
+def _closing_chords(a, e, g, opt, units_m, rejected):
+    """The closing directions (superquadric frame) whose central antipodal chord the gripper can close on:
+    (directions (M, 3) or None, chord widths (M,), the narrowest chord); counts the others in ``rejected``."""
     cl = closing_directions()
-    # the central antipodal chord of each closing direction
     hit, s_lo, s_hi, n_lo, n_hi = line_intersection(np.zeros_like(cl), cl, a, e)
     cos_lo = -np.einsum("ij,ij->i", n_lo, cl)
     cos_hi = np.einsum("ij,ij->i", n_hi, cl)
@@ -345,8 +356,13 @@ def make_candidates(x, g, plane, opt, units_m):
     rejected["wider than the gripper opens"] = int(wide.sum())
     ok &= ~wide
     if not ok.any():
-        return None, rejected, narrowest
-    cl, width_c = cl[ok], width[ok]
+        return None, None, narrowest
+    return cl[ok], width[ok], narrowest
+
+
+def _approach_frames(cl, width_c, R_sq, a, e, plane, g, opt, units_m):
+    """Grasp frames about each closing direction (approaches every 15 deg and along the axes): (R (N, 3, 3),
+    approach z (N, 3), closing y (N, 3), chord widths (N,), openings (N,), the object's half-extent along z (N,))."""
     c_world = cl @ R_sq.T
     down = -plane[:3] if plane is not None else np.array([0.0, 0.0, -1.0])
     z, k = _frames(c_world, down, 15.0, [R_sq[:, i] for i in range(3)])
@@ -358,10 +374,14 @@ def make_candidates(x, g, plane, opt, units_m):
     wc = width_c[k]
     opening = np.minimum(g.max_opening, wc + 2 * opt.clearance * units_m)
     hz = support(z @ R_sq, a, e)                        # object's half-extent along the approach
-    back = opt.approach_distance * units_m
-    margin = opt.margin * units_m
-    # depth: the closing line through the centre, moved towards the palm as the palm and the plane need,
-    # with one, two and three margins of room (the trials then choose between more bite and more room)
+    return R, z, y, wc, opening, hz
+
+
+def _depth_variants(g, plane, R, z, centre, opening, wc, hz, back, margin, units_m):
+    """[(depth (N,), usable (N,) bool)] with one, two and three margins of room.
+
+    Depth: the closing line through the centre, moved towards the palm as the palm and the plane need
+    (the trials then choose between more bite and more room); a variant repeating an earlier depth is dropped."""
     h0 = slope = None
     if plane is not None:
         h0 = lowest_corner(g, plane, R, np.broadcast_to(centre, z.shape), opening, wc, back)
@@ -381,15 +401,12 @@ def make_candidates(x, g, plane, opt, units_m):
         for prev_depth, prev_ok in variants:
             ok_v &= ~(prev_ok & np.isclose(prev_depth, depth, rtol=0.0, atol=0.1 * margin + 1e-12))
         variants.append((depth, ok_v))
-    rejected["no depth clears the palm and the support plane"] = int((~np.any([v[1] for v in variants], axis=0)).sum())
-    sel = np.concatenate([np.flatnonzero(v[1]) for v in variants])
-    depth = np.concatenate([v[0][v[1]] for v in variants])
-    R, z, y, opening, wc, hz = R[sel], z[sel], y[sel], opening[sel], wc[sel], hz[sel]
-    bite = hz + depth
-    if not len(z):
-        return None, rejected, narrowest
-    t = centre + depth[:, None] * z
-    # the actual closing line at that depth
+    return variants
+
+
+def _contact_checks(a, e, R_sq, centre, g, plane, R, t, y, opening, bite, depth, back, opt, units_m, rejected):
+    """The candidates at grasp origins ``t`` whose actual closing line meets the object inside the friction
+    cone and the opening, with fingers, palm and plane clear (nominally): Candidates or None."""
     p0 = (t - centre) @ R_sq
     hit, s_lo, s_hi, n_lo, n_hi = line_intersection(p0, y @ R_sq, a, e)
     w = s_hi - s_lo
@@ -411,12 +428,12 @@ def make_candidates(x, g, plane, opt, units_m):
         rejected["gripper below the support plane"] = int((good & under).sum())
         good &= ~under
     if not good.any():
-        return None, rejected, narrowest
+        return None
     sel = np.flatnonzero(good)
     contacts = np.stack([t[sel] + s_lo[sel, None] * y[sel], t[sel] + s_hi[sel, None] * y[sel]], axis=1)
     normals = np.stack([n_lo[sel] @ R_sq.T, n_hi[sel] @ R_sq.T], axis=1)
     return Candidates(R[sel], t[sel], w[sel], opening[sel], bite[sel], depth[sel], ang[sel], contacts, normals,
-                      rejected), rejected, narrowest
+                      rejected)
 
 
 # --- quality -----------------------------------------------------------------------------
@@ -482,9 +499,9 @@ def draw_perturbations(unc, samples, seed):
     rng = np.random.default_rng(seed)
     per_axis = 1.0 / math.sqrt(3.0)
     return Draws(rng.normal(size=(samples, 3)) * unc.gripper_position * per_axis,
-                 rotations_from_vectors(rng.normal(size=(samples, 3)) * unc.gripper_rotation * per_axis),
+                 matrix_from_rotvec(rng.normal(size=(samples, 3)) * unc.gripper_rotation * per_axis),
                  rng.normal(size=(samples, 3)) * unc.object_position * per_axis,
-                 rotations_from_vectors(rng.normal(size=(samples, 3)) * unc.object_rotation * per_axis),
+                 matrix_from_rotvec(rng.normal(size=(samples, 3)) * unc.object_rotation * per_axis),
                  np.clip(1.0 + rng.normal(size=(samples, 3)) * unc.object_size, 0.5, 1.5),
                  np.clip(rng.normal(unc.friction, unc.friction_sd, size=samples), 0.0, None))
 
@@ -676,19 +693,35 @@ def plan_grasps(x, gripper, plane=None, quality=None, options=None, units="m"):
     narrowest = min(n for _, _, n in per_part)
     down = -plane[:3] if plane is not None else np.array([0.0, 0.0, -1.0])
     if all(c is None for c, _, _ in per_part):
-        reasons = {k: v for k, v in rejected.items() if v}
-        if narrowest > g.max_opening - WIDTH_SLACK * units_m:
-            msg = (f"no grasp: the object is too wide for the {g.name} gripper (narrowest antipodal width "
-                   f"{narrowest / units_m * 1000:.0f} mm, the gripper opens {g.max_opening / units_m * 1000:.0f} mm)")
-        elif plane is not None and (reasons.get("no depth clears the palm and the support plane")
-                                    or reasons.get("gripper below the support plane")):
-            msg = ("no grasp: the object is too flat on the support plane (every closing line that fits the gripper "
-                   "would put a finger or the palm below the plane or miss the object)")
-        else:
-            msg = "no grasp: every candidate collides or misses the friction cone (" + \
-                  ", ".join(f"{k}: {v}" for k, v in reasons.items()) + ")"
-        return Plan([], msg, unc, 0, rejected, time.perf_counter() - t0)
-    # successive halving on each part: every candidate on the first draws, the promising ones on all of them
+        return Plan([], _no_grasp_message(rejected, narrowest, g, plane, units_m), unc, 0, rejected,
+                    time.perf_counter() - t0)
+    cand, part_of, succ, tried, quality_est, pref = _scored(X, per_part, g, plane, uncs, opt, units_m, down, rejected)
+    grasps = []
+    for rank, i in enumerate(_chosen(cand, quality_est, pref, opt, units_m), 1):
+        grasps.append(_grasp_record(cand, i, rank, quality_est, succ, tried, plane, down, opt, units_m))
+        if len(X) > 1:
+            grasps[-1]["part"] = int(part_of[i])
+    msg = _plan_message(grasps, float(quality_est.max()), unc, opt, len(X))
+    return Plan(grasps, msg, unc, len(cand.t), rejected, time.perf_counter() - t0)
+
+
+def _no_grasp_message(rejected, narrowest, g, plane, units_m):
+    """Why no candidate survived, from the rejection counts."""
+    reasons = {k: v for k, v in rejected.items() if v}
+    if narrowest > g.max_opening - WIDTH_SLACK * units_m:
+        return (f"no grasp: the object is too wide for the {g.name} gripper (narrowest antipodal width "
+                f"{narrowest / units_m * 1000:.0f} mm, the gripper opens {g.max_opening / units_m * 1000:.0f} mm)")
+    if plane is not None and (reasons.get("no depth clears the palm and the support plane")
+                              or reasons.get("gripper below the support plane")):
+        return ("no grasp: the object is too flat on the support plane (every closing line that fits the gripper "
+                "would put a finger or the palm below the plane or miss the object)")
+    return "no grasp: every candidate collides or misses the friction cone (" + \
+        ", ".join(f"{k}: {v}" for k, v in reasons.items()) + ")"
+
+
+def _scored(X, per_part, g, plane, uncs, opt, units_m, down, rejected):
+    """Every part's candidates scored by successive halving (every candidate on the first draws, the
+    promising ones on all of them), pooled: (Candidates, part of each, successes, trials, quality, preference)."""
     parts, cands, scores = [], [], []
     for k, (cand, _, _) in enumerate(per_part):
         if cand is None:
@@ -702,6 +735,12 @@ def plan_grasps(x, gripper, plane=None, quality=None, options=None, units="m"):
           ("R", "t", "width", "opening", "bite", "depth", "normal_angle", "contacts", "normals")), rejected)
     part_of = np.concatenate(parts)
     succ, tried, quality_est, pref = (np.concatenate([sc[i] for sc in scores]) for i in range(4))
+    return cand, part_of, succ, tried, quality_est, pref
+
+
+def _chosen(cand, quality_est, pref, opt, units_m):
+    """Indices of the best ``opt.top`` candidates at or above ``opt.min_quality``, none within 1 cm (and
+    nearly the same orientation) of a better one."""
     order = np.lexsort((-pref, -np.round(quality_est, 9)))
     chosen = []
     dist = 0.01 * units_m
@@ -713,32 +752,35 @@ def plan_grasps(x, gripper, plane=None, quality=None, options=None, units="m"):
         chosen.append(i)
         if len(chosen) >= opt.top:
             break
-    retreat_dir = plane[:3] if plane is not None else None
-    grasps = []
-    for rank, i in enumerate(chosen, 1):
-        T = make_transform(cand.R[i], cand.t[i])
-        rdir = retreat_dir if retreat_dir is not None else -cand.R[i][:, 2]
-        grasps.append({
-            "rank": rank,
-            "quality": float(quality_est[i]),
-            "world_from_grasp": T,
-            "width": float(cand.width[i]),
-            "opening": float(cand.opening[i]),
-            "approach_distance": float(opt.approach_distance * units_m),
-            "approach": cand.R[i][:, 2],
-            "closing": cand.R[i][:, 1],
-            "pregrasp_world_from_grasp": T @ make_transform(None, [0.0, 0.0, -opt.approach_distance * units_m]),
-            "retreat": {"direction": np.asarray(rdir, float), "distance": float(opt.retreat_distance * units_m)},
-            "contacts": cand.contacts[i],
-            "normals": cand.normals[i],
-            "kind": _kind(cand.R[i][:, 2], down),
-            "depth": float(cand.bite[i]),
-            "normal_angle_deg": float(cand.normal_angle[i]),
-            "trials": {"succeeded": int(succ[i]), "of": int(tried[i])},
-        })
-        if len(X) > 1:
-            grasps[-1]["part"] = int(part_of[i])
-    best = float(quality_est.max())
+    return chosen
+
+
+def _grasp_record(cand, i, rank, quality_est, succ, tried, plane, down, opt, units_m):
+    """The plan's record of candidate ``i``."""
+    T = make_transform(cand.R[i], cand.t[i])
+    rdir = plane[:3] if plane is not None else -cand.R[i][:, 2]
+    return {
+        "rank": rank,
+        "quality": float(quality_est[i]),
+        "world_from_grasp": T,
+        "width": float(cand.width[i]),
+        "opening": float(cand.opening[i]),
+        "approach_distance": float(opt.approach_distance * units_m),
+        "approach": cand.R[i][:, 2],
+        "closing": cand.R[i][:, 1],
+        "pregrasp_world_from_grasp": T @ make_transform(None, [0.0, 0.0, -opt.approach_distance * units_m]),
+        "retreat": {"direction": np.asarray(rdir, float), "distance": float(opt.retreat_distance * units_m)},
+        "contacts": cand.contacts[i],
+        "normals": cand.normals[i],
+        "kind": _kind(cand.R[i][:, 2], down),
+        "depth": float(cand.bite[i]),
+        "normal_angle_deg": float(cand.normal_angle[i]),
+        "trials": {"succeeded": int(succ[i]), "of": int(tried[i])},
+    }
+
+
+def _plan_message(grasps, best, unc, opt, n_parts):
+    """The plan's one-line summary."""
     if not grasps:
         msg = f"no grasp at or above --min-quality {opt.min_quality:g} (the best has quality {best:.2f})"
     elif grasps[0]["quality"] < CONFIDENT:
@@ -748,9 +790,9 @@ def plan_grasps(x, gripper, plane=None, quality=None, options=None, units="m"):
     else:
         n_conf = sum(1 for gr in grasps if gr["quality"] >= CONFIDENT)
         msg = f"{len(grasps)} grasp(s), {n_conf} confident; best quality {grasps[0]['quality']:.2f} ({grasps[0]['kind']})"
-    if len(X) > 1 and grasps:
-        msg += f" on the union of {len(X)} parts (part {grasps[0]['part']} best)"
-    return Plan(grasps, msg, unc, len(cand.t), rejected, time.perf_counter() - t0)
+    if n_parts > 1 and grasps:
+        msg += f" on the union of {n_parts} parts (part {grasps[0]['part']} best)"
+    return msg
 
 
 # --- flange targets --------------------------------------------------------------------------

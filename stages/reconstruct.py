@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stages.carve import (CarveOptions, StepProgress, carve_outlines, choose_object, cloud_comment, log_carve,
+from stages.carve import (CarveInfo, CarveOptions, StepProgress, carve_outlines, choose_object, cloud_comment, log_carve,
                           prepare_outlines, silhouettes_given)
 from stages.confidence import quality_block, quality_warnings
 from stages.errors import ShapesilError
@@ -38,7 +38,7 @@ from stages.formats.viewset import read_views, truth_of, write_views
 from stages.geometry import superquadric as sq
 from stages.geometry.plane import parse_plane, plane_to_list
 from stages.parts import PartsOptions, choose_parts
-from stages.refine import RefineOptions, log_refine, prepare_view, refine, rest_on_plane
+from stages.refine import RefineInfo, RefineOptions, log_refine, prepare_view, refine, rest_on_plane
 from stages.segment import SegmentOptions
 from stages.stage_options import option
 
@@ -77,14 +77,14 @@ class ReconstructResult:
     points: np.ndarray          # (N, 3) carved cloud, world frame
     thesis_params: np.ndarray   # (11,) the thesis's fit before refinement
     fit_info: dict
-    carve_info: dict
-    refine_info: dict | None
+    carve_info: CarveInfo       # its warnings are in ``warnings``
+    refine_info: RefineInfo | None
     quality: dict | None
     timings: dict
     warnings: list
     masks: list | None = None   # the silhouettes used (when segmented here)
     parts: np.ndarray | None = None   # (K, 11) every part, largest first (K = 1: params[None])
-    parts_info: dict | None = None    # how the number of parts was chosen
+    parts_info: dict | None = None    # how the number of parts was chosen (parts.choose_parts's JSON-shaped record)
 
 
 def _masks_for(viewset, options, progress=None):
@@ -135,8 +135,8 @@ def refine_on_views(x_thesis, masks, views, opt, plane=None, calibration=None, p
     """Refine the thesis fit on the silhouettes (if enabled), choose the parts (when the
     carved ``points`` are given), canonicalise, judge.
 
-    Returns (parts (K, 11), refine_info or None, parts_info or None, quality or None,
-    warnings, timings)."""
+    Returns (parts (K, 11), RefineInfo or None, parts_info (a JSON-shaped dict from
+    ``parts.choose_parts``) or None, quality or None, warnings, timings)."""
     t = {}
     x, refine_info, parts_info = x_thesis, None, None
     if plane is not None:
@@ -165,8 +165,8 @@ def refine_on_views(x_thesis, masks, views, opt, plane=None, calibration=None, p
     if opt.quality:
         t0 = time.perf_counter()
         poses = [v.world_from_camera for v in views]
-        if len(X) == 1 and refine_info and refine_info.get("camera_corrections"):
-            poses = [np.asarray(refine_info["camera_corrections"][v.name]["world_from_camera"]) for v in views]
+        if len(X) == 1 and refine_info and refine_info.camera_corrections:
+            poses = list(refine_info.world_from_camera([v.name for v in views]))
         quality = quality_block(X[0] if len(X) == 1 else X, masks, views, poses=poses, refine_info=refine_info)
         warnings = quality_warnings(quality)
         t["quality"] = time.perf_counter() - t0
@@ -213,8 +213,9 @@ def reconstruct_viewset(viewset, options=None, masks=None, progress=None, exact=
         object needs several: ``parts_info`` says how K was chosen), ``params`` (11,)
         the largest, ``thesis_params`` (11,) the thesis's fit
         before refinement, ``points`` (N, 3) the carved cloud (world frame),
-        ``quality`` (with ``confidence``), ``fit_info``, ``carve_info``,
-        ``refine_info``, ``timings`` (s), ``warnings``.
+        ``quality`` (with ``confidence``), ``fit_info``, ``carve_info`` (a
+        ``carve.CarveInfo``), ``refine_info`` (a ``refine.RefineInfo``, None without the
+        refinement; ``to_json()`` gives either's file record), ``timings`` (s), ``warnings``.
     """
     opt = options or ReconstructOptions()
     t = {}
@@ -239,7 +240,7 @@ def reconstruct_viewset(viewset, options=None, masks=None, progress=None, exact=
     points, carve_info = carve_outlines(outlines, poses, opt.carve, plane=plane,
                                         tolerance_px=carve_tolerance(calibration, viewset.views),
                                         progress=StepProgress(progress, "carve"), exact=exact)
-    warnings += carve_info.pop("warnings")
+    warnings += carve_info.warnings
     t["carve"] = time.perf_counter() - t1
     log_carve(carve_info, len(points), t["carve"])
     t2 = time.perf_counter()
@@ -266,9 +267,9 @@ def fit_block(result, options, views_ref=None):
         "iterations": result.fit_info["iterations"],
         "time_s": result.timings,
         "thesis": {**result.fit_info, "params": sq.vector_to_params(result.thesis_params)},
-        "carve": result.carve_info,
+        "carve": result.carve_info.to_json(warnings=False),
         "options": options.to_dict(),
-        "support_plane": result.carve_info.get("support_plane"),
+        "support_plane": result.carve_info.to_json()["support_plane"],
         "warnings": result.warnings,
     }
     if result.parts_info:
@@ -276,8 +277,8 @@ def fit_block(result, options, views_ref=None):
         if len(result.parts) > 1:
             block["method"] += f" + {len(result.parts)} parts refined as a union"
     if result.refine_info:
-        block["refine"] = result.refine_info
-        block["cost"] = result.refine_info["residual_px"]["rms_after"]
+        block["refine"] = result.refine_info.to_json()
+        block["cost"] = result.refine_info.residual_px.rms_after
         block["cost_units"] = REFINE_COST_UNITS
     if views_ref:
         block["views"] = views_ref
@@ -306,7 +307,7 @@ def run_reconstruct(views_path, out_dir, options=None, overwrite=False, progress
                 v.silhouette = out_dir / "silhouettes" / fname
             write_views(tmp / "views.json", viewset, path_folder=out_dir)
             views_file = out_dir / "views.json"
-        write_ply(tmp / "cloud.ply", result.points, [cloud_comment({**result.carve_info, "units": viewset.units})])
+        write_ply(tmp / "cloud.ply", result.points, [cloud_comment(result.carve_info, viewset.units, warnings=False)])
         block = fit_block(result, opt, rel(views_file, out_dir))
         if truth is not None:
             block["truth"] = rel(truth, out_dir)
@@ -399,8 +400,8 @@ def run_fit(cloud_path, output, views_path=None, options=None, overwrite=False, 
         if parts_info:
             block["parts"] = parts_info
         method += " + silhouette refinement" + (f" + {len(X)} parts refined as a union" if len(X) > 1 else "")
-        block.update({"method": method, "refine": refine_info,
-                      "cost": refine_info["residual_px"]["rms_after"], "cost_units": REFINE_COST_UNITS,
+        block.update({"method": method, "refine": refine_info.to_json(),
+                      "cost": refine_info.residual_px.rms_after, "cost_units": REFINE_COST_UNITS,
                       "views": rel(viewset.path, Path(output).parent), "warnings": warnings + more})
     block["options"] = {"fit": asdict(opt.fit) if kind == "hull" else None, "surface": asdict(surf),
                         "refine": asdict(opt.refine) if viewset is not None else None}

@@ -75,6 +75,7 @@ from stages.fit import local_rotation
 from stages.geometry import superquadric as sq
 from stages.geometry.poses import invert
 from stages.geometry.rasterize import fill_polygons
+from stages.geometry.rotations import matrix_from_rotvec
 from stages.stage_options import option
 
 log = logging.getLogger("shapesil")
@@ -158,6 +159,112 @@ class RefineOptions:
 
 
 DEFAULT_POSE_SIGMA = (0.2, 0.002)   # a well-calibrated arm: 0.2 deg about the camera centre, 0.2 % of the distance
+
+
+@dataclass
+class CameraCorrection:
+    """How the refinement corrected one camera's pose: turned by ``rotation_vector``
+    ((3,) rad, camera frame) about its own centre, the centre moved by ``shift`` ((3,),
+    world axes, the views' units); ``world_from_camera`` (4, 4) the corrected pose."""
+
+    rotation_vector: np.ndarray
+    shift: np.ndarray
+    world_from_camera: np.ndarray
+
+    @property
+    def angle_deg(self):
+        return float(np.degrees(np.linalg.norm(self.rotation_vector)))
+
+    def to_json(self):
+        return {"rotation_vector_deg": [float(v) for v in np.degrees(self.rotation_vector)],
+                "angle_deg": self.angle_deg,
+                "shift": [float(v) for v in self.shift], "shift_length": float(np.linalg.norm(self.shift)),
+                "world_from_camera": self.world_from_camera.tolist()}
+
+
+@dataclass
+class CameraPrior:
+    """One camera's pose prior: rotation sigma (deg, about its centre) and shift sigma (the views' units)."""
+
+    rotation_deg: float
+    shift: float
+
+    def to_json(self):
+        return {"rotation_deg": self.rotation_deg, "shift": self.shift}
+
+
+@dataclass
+class BoundaryResiduals:
+    """The silhouette boundary points' signed distances to the outline (px), before and after."""
+
+    rms_before: float
+    rms_after: float
+    median_abs_after: float
+    max_abs_after: float
+    systematic_after: float   # smoothed along each outline (``systematic_rms``, median): a misfit, not noise
+
+    def to_json(self):
+        return asdict(self)
+
+
+@dataclass
+class RefineInfo:
+    """What ``refine`` did, for the next stages (arrays) and, through ``to_json``, the
+    superquadric file's ``fit.refine`` block."""
+
+    method: str
+    residual_px: BoundaryResiduals
+    per_view_rms_px: dict              # view name -> px
+    start: str                         # the start that won
+    starts_refined: list               # labels of the starts refined fully
+    polished: bool
+    searched_twice: bool
+    solver: str                        # "trf" or "dogbox"
+    start_costs: list                  # the probes' costs, lowest first
+    evaluations: int
+    status: int
+    message: str
+    boundary_points: int
+    view_coverage: float
+    shallow_prior: tuple | None        # ((3,) weak direction, weight) or None
+    support_plane: np.ndarray | None   # (4,)
+    camera_prior: dict | None          # view name -> CameraPrior (None: the poses were not refined)
+    camera_prior_source: str | None
+    camera_corrections: dict           # view name -> CameraCorrection (zero when the poses were not refined)
+    time_s: float
+    options: RefineOptions
+
+    def world_from_camera(self, names):
+        """(V, 4, 4) the corrected poses of the views ``names``."""
+        return np.stack([self.camera_corrections[n].world_from_camera for n in names])
+
+    def to_json(self):
+        return {
+            "method": self.method,
+            "residual_px": self.residual_px.to_json(),
+            "per_view_rms_px": dict(self.per_view_rms_px),
+            "start": self.start,
+            "starts_refined": list(self.starts_refined),
+            "polished": self.polished,
+            "searched_twice": self.searched_twice,
+            "solver": self.solver,
+            "start_costs": list(self.start_costs),
+            "evaluations": self.evaluations,
+            "status": self.status,
+            "message": self.message,
+            "boundary_points": self.boundary_points,
+            "view_coverage": self.view_coverage,
+            "shallow_prior": None if self.shallow_prior is None else
+            {"direction": [float(v) for v in self.shallow_prior[0]], "weight": float(self.shallow_prior[1])},
+            "support_plane": None if self.support_plane is None else [float(v) for v in self.support_plane],
+            "camera_prior": None if self.camera_prior is None else
+            {k: p.to_json() for k, p in self.camera_prior.items()},
+            "camera_prior_source": self.camera_prior_source,
+            "camera_corrections": {k: c.to_json() for k, c in self.camera_corrections.items()},
+            "camera_corrections_deg": {k: c.angle_deg for k, c in self.camera_corrections.items()},
+            "time_s": self.time_s,
+            "options": asdict(self.options),
+        }
 
 
 @dataclass
@@ -329,7 +436,7 @@ class Projector:
         """Turn each camera by a small rotation (V, 3) (radians, camera frame) about its centre,
         and move its centre by ``shifts`` (V, 3) (world axes, normalised units)."""
         omegas = np.asarray(omegas, dtype=float).reshape(-1, 3)
-        self.Rcw = np.stack([rotvec_matrix(w) @ R for w, R in zip(omegas, self.Rcw0)])
+        self.Rcw = np.stack([matrix_from_rotvec(w) @ R for w, R in zip(omegas, self.Rcw0)])
         self.O = self.O0 if shifts is None else self.O0 + np.asarray(shifts, dtype=float).reshape(-1, 3)
 
     def support(self, vi, u, theta, R, dR=None, h_start=None, iterations=40, camera_jac=False):
@@ -389,16 +496,6 @@ class Projector:
         n_c = np.column_stack([u, -h])
         Jc = np.cross(Xc, n_c) / depth[:, None]  # turning the camera by w changes g by w . (W_c x n_c)
         return h, touch, J, Jc
-
-
-def rotvec_matrix(w):
-    """Rotation matrix of a rotation vector (Rodrigues)."""
-    t = float(np.linalg.norm(w))
-    if t < 1e-15:
-        return np.eye(3)
-    k = np.asarray(w, dtype=float) / t
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(t) * K + (1 - math.cos(t)) * K @ K
 
 
 def nearest_directions(points, poly, u_poly, hint=None, window=4):
@@ -760,7 +857,7 @@ def _retry_candidates(x_best, x0, opt, plane=None):
         n = np.asarray(plane[:3], float)
         Rb = sq.rotation(x_best)
         for d in (-30, -15, 15, 30):
-            out.append((f"best turned {d:+d} deg about the plane's normal", rotvec_matrix(n * math.radians(d)) @ Rb,
+            out.append((f"best turned {d:+d} deg about the plane's normal", matrix_from_rotvec(n * math.radians(d)) @ Rb,
                         x_best[0:3].copy(), np.clip(x_best[3:5], opt.e_min + 1e-6, opt.e_max - 1e-6),
                         x_best[8:11] - x0[8:11]))
     R, a, e = sq.rotation(x_best), x_best[0:3].copy(), x_best[3:5].copy()
@@ -809,7 +906,7 @@ def refine(x0, views, options=None, camera_sigma=None, progress=None, plane=None
     ``progress(i, n, label)`` before each start that is refined fully. With
     ``plane`` ((4,) [nx, ny, nz, d], world frame, the object on the +n side) the
     superquadric rests on it: its lowest point lies on the plane. Returns
-    ((11,) refined parameters, info dict). ``calibration`` (what
+    ((11,) refined parameters, RefineInfo). ``calibration`` (what
     ``stages.formats.calibration_files.calibration_uncertainty`` returns) gives
     the pose prior when ``options.pose_sigma`` is not set.
 
@@ -818,7 +915,7 @@ def refine(x0, views, options=None, camera_sigma=None, progress=None, plane=None
     misses the silhouettes (RMS over ``retry_px``), refine the other probes and
     the retry starts too and keep the lowest robust cost. When some camera had to
     be turned by ``bounded_search_turned`` of its prior, run that search again with
-    the bounded active-set solver and keep the lower cost (``info["solver"]``).
+    the bounded active-set solver and keep the lower cost (``info.solver``).
     """
     import warnings
 
@@ -844,29 +941,90 @@ def pose_prior(views, centre, opt, calibration=None):
 
 
 def _refine(x0, views, opt, camera_sigma, progress, plane, calibration):
+    """``refine``'s work: set the problem up, search, search again bounded, polish, report."""
     t0 = time.perf_counter()
-    x0 = np.asarray(x0, dtype=float)
-    centre = x0[8:11].copy()
-    scale = float(np.max(x0[0:3]))
-    if not (np.all(np.isfinite(x0)) and scale > 0):
-        raise ShapesilError("refine: the starting superquadric is degenerate (its sizes are zero or not finite)")
-    proj = Projector(views, centre, scale)
-    n_pts = sum(len(v.points) for v in views)
-    lo = [1e-4] * 3 + [opt.e_min] * 2 + [-math.pi] * 3 + [-1e3] * 3
-    hi = [1e3] * 3 + [opt.e_max] * 2 + [math.pi] * 3 + [1e3] * 3
-    count = {"nfev": 0}
-    prior_source = "given"
-    if opt.poses and camera_sigma is None:
-        camera_sigma, prior_source = pose_prior(views, centre, opt, calibration)
-    posed = bool(opt.poses) and camera_sigma is not None and bool(np.all(np.asarray(camera_sigma[0]) > 0))
-    rot_sigma = np.asarray(camera_sigma[0], float) if posed else None
-    shift_sigma = np.asarray(camera_sigma[1], float) / scale if posed else None
-    if posed and (not opt.pose_shifts or not np.all(shift_sigma > 0)):
-        shift_sigma = None
+    job = _Refinement(x0, views, opt, camera_sigma, plane, calibration)
+    x0 = job.x0
+    th_start = np.concatenate([x0[0:3] / job.scale, np.clip(x0[3:5], opt.e_min + 1e-6, opt.e_max - 1e-6), np.zeros(6)])
+    r_before = OutlineResiduals(job.proj, views, opt.directions)(th_start, sq.rotation(x0))
+    starts = _start_candidates(x0, opt, job.plane, weak=job.weak if job.shallow is not None else None)
+    found = job.search("trf", starts, progress)
+    found, solver, searched_twice = job.bounded_search(found, starts, progress)
+    res, label, R0, probes, tried = found
+    res, polished = job.polish(res, R0)
+    x = job.to_x(R0, res.x)
+    if job.plane is not None:
+        x = rest_on_plane(x, job.plane)  # exactly: the constraint held it there to a small fraction of a pixel
+    info = job.info(res, r_before, label, tried, probes, polished, searched_twice, solver, time.perf_counter() - t0)
+    return x, info
 
-    def solve(model, R0, th, nfev, f_scale=None, method="trf"):
+
+class _Refinement:
+    """One refinement problem: the normalised frame (centred on the start, scaled by its
+    largest size), the bounds, the pose prior, the residual models, and the solves on them."""
+
+    def __init__(self, x0, views, opt, camera_sigma, plane, calibration):
+        self.x0 = x0 = np.asarray(x0, dtype=float)
+        self.views, self.opt = views, opt
+        self.centre = x0[8:11].copy()
+        self.scale = float(np.max(x0[0:3]))
+        if not (np.all(np.isfinite(x0)) and self.scale > 0):
+            raise ShapesilError("refine: the starting superquadric is degenerate (its sizes are zero or not finite)")
+        self.proj = Projector(views, self.centre, self.scale)
+        self.n_pts = sum(len(v.points) for v in views)
+        self.split = np.cumsum([len(v.points) for v in views])[:-1]
+        self.lo = [1e-4] * 3 + [opt.e_min] * 2 + [-math.pi] * 3 + [-1e3] * 3
+        self.hi = [1e3] * 3 + [opt.e_max] * 2 + [math.pi] * 3 + [1e3] * 3
+        self.nfev = 0
+        self._pose_prior(camera_sigma, calibration)
+        self.plane = self.plane_n = None
+        if plane is not None:
+            self.plane = np.asarray(plane, float)
+            # in the normalised frame
+            self.plane_n = np.append(self.plane[:3], (float(self.plane[:3] @ self.centre) + self.plane[3]) / self.scale)
+        self._models()
+
+    def _pose_prior(self, camera_sigma, calibration):
+        opt = self.opt
+        self.prior_source = "given"
+        if opt.poses and camera_sigma is None:
+            camera_sigma, self.prior_source = pose_prior(self.views, self.centre, opt, calibration)
+        self.camera_sigma = camera_sigma
+        self.posed = bool(opt.poses) and camera_sigma is not None and bool(np.all(np.asarray(camera_sigma[0]) > 0))
+        self.rot_sigma = np.asarray(camera_sigma[0], float) if self.posed else None
+        self.shift_sigma = np.asarray(camera_sigma[1], float) / self.scale if self.posed else None
+        if self.posed and (not opt.pose_shifts or not np.all(self.shift_sigma > 0)):
+            self.shift_sigma = None
+
+    def _models(self):
+        """The outline residuals refined on, the cheaper probe ranking the starts, and the evaluations' factor."""
+        opt, views, proj = self.opt, self.views, self.proj
+        self.coverage, self.weak = weak_direction(views, self.centre)
+        self.shallow = None
+        if opt.shallow_px > 0 and self.coverage < opt.shallow_below:
+            # the views leave ``weak`` open: of the shapes the silhouettes allow, prefer the shallowest along it.
+            # Each pixel of extent along it costs as much as shallow_px of misfit at every boundary point
+            # (N shallow_px^2 in the sum of squares), fading in as the coverage drops
+            dist = float(np.mean(np.linalg.norm(proj.O0, axis=1)))
+            fade = 1.0 - self.coverage / opt.shallow_below
+            self.shallow = (self.weak, fade * self.n_pts * opt.shallow_px ** 2 * float(np.mean(proj.focal))
+                            / max(dist, _TINY))
+        self.outline = OutlineResiduals(proj, views, opt.directions, self.rot_sigma, self.shift_sigma,
+                                        opt.pose_prior_px, self.plane_n, self.shallow)
+        self.probe = SupportResiduals(proj, views, self.plane_n)
+        if self.plane is not None and self.shallow is not None:
+            # few or close views on a plane: the 16-direction probe says too little to rank the upright starts;
+            # probe on the outline itself (cameras as given)
+            self.probe = OutlineResiduals(proj, views, opt.probe_directions * 2, plane=self.plane_n,
+                                          shallow=self.shallow)
+        # with a weakly seen direction, or upright starts on a plane, the starts are far from the answer: give
+        # every solve twice the evaluations
+        self.evals = 2 if (self.shallow is not None or self.plane is not None) else 1
+
+    def solve(self, model, R0, th, nfev, f_scale=None, method="trf"):
+        opt, lo, hi = self.opt, self.lo, self.hi
         model.reset()
-        proj.set_corrections(np.zeros((len(views), 3)))
+        self.proj.set_corrections(np.zeros((len(self.views), 3)))
         extra = model.size - 11 if hasattr(model, "size") else 0
         b = (lo + list(-10 * model.sigmas) if extra else lo, hi + list(10 * model.sigmas) if extra else hi)
         warm = th[11:] if len(th) == 11 + extra else np.zeros(extra)   # a polish keeps the corrections it has
@@ -879,136 +1037,106 @@ def _refine(x0, views, opt, camera_sigma, progress, plane, calibration):
         r = least_squares(lambda t: model(t, R0), th, jac=lambda t: model(t, R0, jac=True)[1], bounds=b,
                           loss=loss, f_scale=f_scale or opt.loss_scale, x_scale="jac", max_nfev=nfev, method=method,
                           xtol=None if method == "dogbox" else 1e-10, ftol=1e-10, gtol=1e-10)
-        count["nfev"] += r.nfev
+        self.nfev += r.nfev
         return r
 
-    def rms(res):
-        return float(np.sqrt(np.mean(res.fun[:n_pts] ** 2)))
+    def misfit(self, res):
+        return systematic_rms(res.fun[:self.n_pts], self.views, self.opt.retry_window, "median")
 
-    def misfit(res):
-        return systematic_rms(res.fun[:n_pts], views, opt.retry_window, "median")
+    def needs_retry(self, res):
+        return (self.misfit(res) > self.opt.retry_px
+                or systematic_rms(res.fun[:self.n_pts], self.views, self.opt.retry_window, "p90")
+                > self.opt.retry_tail_px)
 
-    def needs_retry(res):
-        return (misfit(res) > opt.retry_px
-                or systematic_rms(res.fun[:n_pts], views, opt.retry_window, "p90") > opt.retry_tail_px)
-
-    def to_x(R0, th):
-        th, _ = tie_to_plane(th, R0, plane_n)
+    def to_x(self, R0, th):
+        th, _ = tie_to_plane(th, R0, self.plane_n)
         R, _ = local_rotation(R0, th[5:8])
-        return sq.from_pose(th[0:3] * scale, th[3:5], R, th[8:11] * scale + centre)
+        return sq.from_pose(th[0:3] * self.scale, th[3:5], R, th[8:11] * self.scale + self.centre)
 
-    probe = None  # made once the plane is known
-
-    def probe_all(cands, stop_early):
+    def probe_all(self, cands, stop_early):
+        """Each start solved cheaply on the probe: [(cost, label, R0, theta)], lowest cost first."""
         found = []
         for label, R0, a, e, *shift in cands:
-            t = shift[0] / scale if shift else np.zeros(3)
-            r = solve(probe, R0, np.concatenate([a / scale, e, np.zeros(3), t]), evals * opt.probe_evals)
+            t = shift[0] / self.scale if shift else np.zeros(3)
+            r = self.solve(self.probe, R0, np.concatenate([a / self.scale, e, np.zeros(3), t]),
+                           self.evals * self.opt.probe_evals)
             found.append((float(r.cost), label, R0, r.x))
-            if stop_early and np.sqrt(np.mean(r.fun ** 2)) < opt.probe_good_px:
+            if stop_early and np.sqrt(np.mean(r.fun ** 2)) < self.opt.probe_good_px:
                 break  # this start already matches the silhouettes: no other can do much better
         return sorted(found, key=lambda p: p[0])
 
-    plane_n = None
-    if plane is not None:
-        plane = np.asarray(plane, float)
-        plane_n = np.append(plane[:3], (float(plane[:3] @ centre) + plane[3]) / scale)  # in the normalised frame
-    coverage, weak = weak_direction(views, centre)
-    shallow = None
-    if opt.shallow_px > 0 and coverage < opt.shallow_below:
-        # the views leave ``weak`` open: of the shapes the silhouettes allow, prefer the shallowest along it.
-        # Each pixel of extent along it costs as much as shallow_px of misfit at every boundary point
-        # (N shallow_px^2 in the sum of squares), fading in as the coverage drops
-        dist = float(np.mean(np.linalg.norm(proj.O0, axis=1)))
-        fade = 1.0 - coverage / opt.shallow_below
-        shallow = (weak, fade * n_pts * opt.shallow_px ** 2 * float(np.mean(proj.focal)) / max(dist, _TINY))
-    outline = OutlineResiduals(proj, views, opt.directions, rot_sigma, shift_sigma, opt.pose_prior_px, plane_n,
-                               shallow)
-    probe = SupportResiduals(proj, views, plane_n)
-    if plane is not None and shallow is not None:
-        # few or close views on a plane: the 16-direction probe says too little to rank the upright starts;
-        # probe on the outline itself (cameras as given)
-        probe = OutlineResiduals(proj, views, opt.probe_directions * 2, plane=plane_n, shallow=shallow)
-    # with a weakly seen direction, or upright starts on a plane, the starts are far from the answer: give
-    # every solve twice the evaluations
-    evals = 2 if (shallow is not None or plane is not None) else 1
-    th_start = np.concatenate([x0[0:3] / scale, np.clip(x0[3:5], opt.e_min + 1e-6, opt.e_max - 1e-6), np.zeros(6)])
-    r_before = OutlineResiduals(proj, views, opt.directions)(th_start, sq.rotation(x0))
-    starts = _start_candidates(x0, opt, plane, weak=weak if shallow is not None else None)
-
-    def search(method, probes=None):
+    def search(self, method, starts, progress, probes=None):
         """Refine the best-probed start with ``method``, and more starts when it misses:
         (result, label, R0, probes, labels refined)."""
-        probes = probes or probe_all(starts, plane is None)
+        opt = self.opt
+        probes = probes or self.probe_all(starts, self.plane is None)
         _, label, R0, th = probes[0]
         if progress:
             progress(1, 1, label)
-        best = (solve(outline, R0, th, evals * opt.max_evals, method=method), label, R0)
+        best = (self.solve(self.outline, R0, th, self.evals * opt.max_evals, method=method), label, R0)
         tried = [label]
-        if needs_retry(best[0]):
-            more = probes[1:] + probe_all(_retry_candidates(to_x(R0, best[0].x), x0, opt, plane), False)
+        if self.needs_retry(best[0]):
+            more = probes[1:] + self.probe_all(_retry_candidates(self.to_x(R0, best[0].x), self.x0, opt, self.plane),
+                                               False)
             chosen = sorted(more, key=lambda p: p[0])[: opt.retries]
             for i, (_, label, R0, th) in enumerate(chosen):
                 if progress:
                     progress(i + 1, len(chosen), f"retry: {label}")
-                res = solve(outline, R0, th, evals * opt.max_evals, method=method)
+                res = self.solve(self.outline, R0, th, self.evals * opt.max_evals, method=method)
                 tried.append(label)
                 if res.cost < best[0].cost:
                     best = (res, label, R0)
         return (*best, probes, tried)
 
-    res, label, R0, probes, tried = search("trf")
-    split = np.cumsum([len(v.points) for v in views])[:-1]
-    solver, searched_twice = "trf", False
-    if posed and opt.bounded_search and _turned(outline, res.x, rot_sigma) >= opt.bounded_search_turned:
-        # the cameras had to be corrected: search again with the bounded (active-set) solver, keep the lower cost
-        searched_twice = True
-        alt = search("dogbox", probes)
+    def bounded_search(self, found, starts, progress):
+        """When the cameras had to be corrected, search again with the bounded (active-set) solver and keep
+        the lower cost: (search result, solver, searched twice)."""
+        opt = self.opt
+        res, probes = found[0], found[3]
+        if not (self.posed and opt.bounded_search
+                and _turned(self.outline, res.x, self.rot_sigma) >= opt.bounded_search_turned):
+            return found, "trf", False
+        alt = self.search("dogbox", starts, progress, probes)
         if np.all(np.isfinite(alt[0].x)) and alt[0].cost < res.cost:
-            res, label, R0, probes, tried = alt
-            solver = "dogbox"
-    polished = False
-    if opt.polish_scale > opt.loss_scale and opt.loss != "linear" and posed:
-        worst = max(float(np.sqrt(np.mean(rv ** 2))) for rv in np.split(res.fun[:n_pts], split))
-        if worst <= opt.polish_below_px and _turned(outline, res.x, rot_sigma) >= opt.polish_turned:
-            res2 = solve(outline, R0, res.x, evals * opt.polish_evals, f_scale=opt.polish_scale)
+            return alt, "dogbox", True
+        return found, "trf", True
+
+    def polish(self, res, R0):
+        """A last solve with a wider robust scale, when every view fits and some camera was turned:
+        (result, polished)."""
+        opt = self.opt
+        if not (opt.polish_scale > opt.loss_scale and opt.loss != "linear" and self.posed):
+            return res, False
+        worst = max(float(np.sqrt(np.mean(rv ** 2))) for rv in np.split(res.fun[:self.n_pts], self.split))
+        if worst <= opt.polish_below_px and _turned(self.outline, res.x, self.rot_sigma) >= opt.polish_turned:
+            res2 = self.solve(self.outline, R0, res.x, self.evals * opt.polish_evals, f_scale=opt.polish_scale)
             if np.all(np.isfinite(res2.x)):
-                res, polished = res2, True
-    corrections, shifts = outline.corrections(res.x) if posed else (np.zeros((len(views), 3)), None)
-    shifts = np.zeros((len(views), 3)) if shifts is None else shifts * scale
-    x = to_x(R0, res.x)
-    if plane is not None:
-        x = rest_on_plane(x, plane)  # exactly: the constraint held it there to a small fraction of a pixel
-    r = res.fun[:n_pts]
-    info = {
-        "method": "signed distances of silhouette boundaries to the projected outline, robust least squares (soft-L1)"
-                  + (", each camera's pose corrected jointly (Gaussian prior)" if posed else ""),
-        "residual_px": {"rms_before": float(np.sqrt(np.mean(r_before[:n_pts] ** 2))), "rms_after": float(np.sqrt(np.mean(r ** 2))),
-                        "median_abs_after": float(np.median(np.abs(r))), "max_abs_after": float(np.max(np.abs(r))),
-                        "systematic_after": misfit(res)},
-        "per_view_rms_px": {v.name: float(np.sqrt(np.mean(rv ** 2))) for v, rv in zip(views, np.split(r, split))},
-        "start": label,
-        "starts_refined": tried,
-        "polished": polished,
-        "searched_twice": searched_twice,
-        "solver": solver,
-        "start_costs": [p[0] for p in probes],
-        "evaluations": int(count["nfev"]),
-        "status": int(res.status),
-        "message": str(res.message),
-        "boundary_points": int(n_pts),
-        "view_coverage": coverage,
-        "shallow_prior": None if shallow is None else {"direction": [float(v) for v in weak], "weight": float(shallow[1])},
-        "support_plane": None if plane is None else [float(v) for v in plane],
-        "camera_prior": {v.name: {"rotation_deg": float(np.degrees(sg)), "shift": float(ss)}
-                         for v, sg, ss in zip(views, camera_sigma[0], camera_sigma[1])} if posed else None,
-        "camera_prior_source": prior_source if posed else None,
-        "camera_corrections": {v.name: correction_record(w, t, v) for v, w, t in zip(views, corrections, shifts)},
-        "camera_corrections_deg": {v.name: float(np.degrees(np.linalg.norm(w))) for v, w in zip(views, corrections)},
-        "time_s": time.perf_counter() - t0,
-        "options": asdict(opt),
-    }
-    return x, info
+                return res2, True
+        return res, False
+
+    def info(self, res, r_before, label, tried, probes, polished, searched_twice, solver, seconds):
+        """The RefineInfo of the final solve ``res``."""
+        views, n_pts, posed, shallow = self.views, self.n_pts, self.posed, self.shallow
+        corrections, shifts = self.outline.corrections(res.x) if posed else (np.zeros((len(views), 3)), None)
+        shifts = np.zeros((len(views), 3)) if shifts is None else shifts * self.scale
+        r = res.fun[:n_pts]
+        return RefineInfo(
+            method="signed distances of silhouette boundaries to the projected outline, robust least squares "
+                   "(soft-L1)" + (", each camera's pose corrected jointly (Gaussian prior)" if posed else ""),
+            residual_px=BoundaryResiduals(float(np.sqrt(np.mean(r_before[:n_pts] ** 2))),
+                                          float(np.sqrt(np.mean(r ** 2))), float(np.median(np.abs(r))),
+                                          float(np.max(np.abs(r))), self.misfit(res)),
+            per_view_rms_px={v.name: float(np.sqrt(np.mean(rv ** 2))) for v, rv in zip(views, np.split(r, self.split))},
+            start=label, starts_refined=tried, polished=polished, searched_twice=searched_twice, solver=solver,
+            start_costs=[p[0] for p in probes], evaluations=int(self.nfev), status=int(res.status),
+            message=str(res.message), boundary_points=int(n_pts), view_coverage=self.coverage,
+            shallow_prior=None if shallow is None else (np.array(self.weak, float), float(shallow[1])),
+            support_plane=None if self.plane is None else np.array(self.plane, float),
+            camera_prior={v.name: CameraPrior(float(np.degrees(sg)), float(ss))
+                          for v, sg, ss in zip(views, self.camera_sigma[0], self.camera_sigma[1])} if posed else None,
+            camera_prior_source=self.prior_source if posed else None,
+            camera_corrections={v.name: correction_record(w, t, v) for v, w, t in zip(views, corrections, shifts)},
+            time_s=seconds, options=self.opt)
 
 
 def _turned(outline, theta, rot_sigma):
@@ -1038,20 +1166,16 @@ def systematic_rms(r, views, window=9, stat="rms"):
 
 
 def correction_record(w, shift, view):
-    """What a camera correction means, for the output: the small rotation (camera
-    frame, degrees, about the camera's own centre) and its size, the move of the
-    centre (world axes, the views' units) and its length, and the corrected
-    ``world_from_camera``."""
+    """The CameraCorrection of ``view`` turned by ``w`` ((3,) rad, camera frame) and moved by ``shift`` ((3,), world)."""
     w = np.asarray(w, float)
-    return {"rotation_vector_deg": [float(v) for v in np.degrees(w)], "angle_deg": float(np.degrees(np.linalg.norm(w))),
-            "shift": [float(v) for v in shift], "shift_length": float(np.linalg.norm(shift)),
-            "world_from_camera": corrected_pose(view.camera_from_world, w, shift).tolist()}
+    shift = np.asarray(shift, float)
+    return CameraCorrection(w, shift, corrected_pose(view.camera_from_world, w, shift))
 
 
 def corrected_pose(camera_from_world, w, shift=None):
     """world_from_camera (4, 4) of a camera turned by the rotation vector ``w`` (camera
     frame) about its centre, and its centre moved by ``shift`` (world)."""
-    R = rotvec_matrix(w) @ camera_from_world[:3, :3]
+    R = matrix_from_rotvec(w) @ camera_from_world[:3, :3]
     origin = -camera_from_world[:3, :3].T @ camera_from_world[:3, 3]
     T = np.eye(4)
     T[:3, :3] = R.T
@@ -1083,10 +1207,10 @@ def view_agreement(x, mask, camera, world_from_camera, k=512):
 
 
 def log_refine(info, seconds):
-    r = info["residual_px"]
-    moved = {k: v for k, v in info.get("camera_corrections_deg", {}).items() if v > 0}
+    r = info.residual_px
+    moved = {k: c.angle_deg for k, c in info.camera_corrections.items() if c.angle_deg > 0}
     log.info("refine: boundary residual %.2f -> %.2f px RMS from start %r (%d start(s) refined, %d evaluations)%s, "
-             "%.0f ms", r["rms_before"], r["rms_after"], info["start"], len(info.get("starts_refined") or []) or 1,
-             info["evaluations"], f", cameras corrected by {', '.join(f'{k} {v:.2f} deg' for k, v in moved.items())}"
+             "%.0f ms", r.rms_before, r.rms_after, info.start, len(info.starts_refined or []) or 1,
+             info.evaluations, f", cameras corrected by {', '.join(f'{k} {v:.2f} deg' for k, v in moved.items())}"
              if moved else "", 1000 * seconds)
-    log.debug("refine: per view RMS %s", info.get("per_view_rms_px"))
+    log.debug("refine: per view RMS %s", info.per_view_rms_px)

@@ -32,12 +32,12 @@ def test_fibonacci_sphere_is_even():
 def test_carved_points_lie_on_the_visual_hull_around_the_object(name):
     sc, vs, masks = capture(thesis_table1(name))
     pts, info = carve_viewset(vs, CarveOptions(tolerance_px=0), masks=masks)
-    assert pts.shape == (2000, 3) and info["unshrunk_points"] == 0
+    assert pts.shape == (2000, 3) and info.unshrunk_points == 0
     # the hull contains the object: carved points are outside it or on its surface ...
     assert inside_fraction(sc.solid, pts) < 0.005
     # ... the sphere encloses the object ...
     V, _ = sc.solid.mesh(64)
-    centre, radius = np.array(info["sphere_centre"]), info["sphere_radius"]
+    centre, radius = info.sphere_centre, info.sphere_radius
     assert np.linalg.norm(V - centre, axis=1).max() < radius
     # ... and every point projects onto (or just inside) each silhouette's boundary in some view
     from stages.geometry.poses import apply, invert
@@ -76,7 +76,7 @@ def test_more_views_only_ever_carve_tighter():
     sub = ViewSet(vs.views[:3], vs.units)
     p3, i3 = carve_viewset(sub, masks=masks[:3])
     # same sphere directions; with two more views every point ends nearer the centre or where it was
-    c3, c5 = np.array(i3["sphere_centre"]), np.array(i5["sphere_centre"])
+    c3, c5 = i3.sphere_centre, i5.sphere_centre
     d3, d5 = np.linalg.norm(p3 - c3, axis=1), np.linalg.norm(p5 - c5, axis=1)
     assert d5.mean() < d3.mean()
     assert inside_fraction(sc.solid, p5) < 0.005
@@ -89,13 +89,13 @@ def test_border_view_does_not_cut_away_the_hidden_part():
     sc, vs, masks = capture(doc)
     assert masks[0][0].any() or masks[0][-1].any()  # really cut off
     pts, info = carve_viewset(vs, masks=masks)
-    assert "view_00" in info["border_views"]
+    assert "view_00" in info.border_views
     assert inside_fraction(sc.solid, pts) < 0.005  # nothing of the object was carved away
     top = pts[:, 2].max()
     assert 1.25 <= top < 1.25 * 1.5  # the other views bound the hidden top
-    assert info["unshrunk_points"] == 0
+    assert info.unshrunk_points == 0
     V, _ = sc.solid.mesh(32)  # the bounding sphere still encloses the object
-    assert np.linalg.norm(V - np.array(info["sphere_centre"]), axis=1).max() < info["sphere_radius"]
+    assert np.linalg.norm(V - info.sphere_centre, axis=1).max() < info.sphere_radius
 
 
 def test_empty_silhouette_is_an_error_naming_the_view():
@@ -151,9 +151,9 @@ def test_the_tolerance_grows_every_silhouette_by_that_many_pixels():
     sc, vs, masks = capture(thesis_table1("cube"))
     tight, _ = carve_viewset(vs, CarveOptions(tolerance_px=0), masks=masks)
     loose, info = carve_viewset(vs, CarveOptions(tolerance_px=3), masks=masks)
-    assert info["tolerance_px"] == 3
+    assert info.tolerance_px == 3
     assert max(_px_outside(tight, vs, masks)) <= 1.5 and 3.0 <= max(_px_outside(loose, vs, masks)) <= 4.5
-    c = np.array(info["sphere_centre"])
+    c = info.sphere_centre
     assert np.linalg.norm(loose - c, axis=1).mean() > np.linalg.norm(tight - c, axis=1).mean()
 
 
@@ -164,7 +164,7 @@ def test_with_many_views_one_wrong_silhouette_does_not_cut_the_object():
     ys, xs = np.nonzero(bad[2])
     bad[2][ys[ys < np.percentile(ys, 40)], xs[ys < np.percentile(ys, 40)]] = False  # a shadowed part lost
     pts, info = carve_viewset(vs, masks=bad)
-    assert info["misses"] == 1                                  # default: one per six views
+    assert info.misses == 1                                  # default: one per six views
     assert inside_fraction(sc.solid, pts) < 0.005               # nothing of the object carved away
     strict, _ = carve_viewset(vs, CarveOptions(misses=0), masks=bad)
     assert inside_fraction(sc.solid, strict) > 0.05             # the plain intersection cuts it
@@ -181,7 +181,7 @@ def test_rays_reach_a_thin_parts_tip():
     sc, vs, masks = capture(centred_orthogonal(spike, 0.5, camera={"width": 1280, "height": 960, "fov_deg": 40}))
     with_tips, info = carve_viewset(vs, masks=masks)
     without, _ = carve_viewset(vs, CarveOptions(extremes=0), masks=masks)
-    assert len(with_tips) == len(without) == 2000 and info["extreme_rays"] > 0
+    assert len(with_tips) == len(without) == 2000 and info.extreme_rays > 0
     tip = 0.08
     assert with_tips[:, 2].max() >= tip - 0.003      # within 3 mm of the tip (a few rays' spacing there)
     assert without[:, 2].max() < with_tips[:, 2].max()
@@ -196,7 +196,7 @@ def test_nothing_is_carved_below_the_support_plane(tmp_path):
     free, _ = carve_viewset(vs, masks=masks)
     assert free[:, 2].min() < -0.005                 # the views' shadows reach below the table
     on, info = carve_viewset(vs, masks=masks, support_plane=np.array([0, 0, 1.0, 0]))
-    assert on[:, 2].min() >= -1e-9 and info["support_plane"] == [0, 0, 1.0, 0]
+    assert on[:, 2].min() >= -1e-9 and info.to_json()["support_plane"] == [0, 0, 1.0, 0]
     assert inside_fraction(sc.solid, on) < 0.005
     # from views.json, and the command line's overrides it
     from stages.formats.fileformats import write_mask
@@ -233,10 +233,10 @@ def test_close_narrow_views_give_a_bounded_hull_and_say_so():
     sc, vs, masks = capture(doc)
     pts, info = carve_viewset(vs, masks=masks)
     cams = np.array([v.world_from_camera[:3, 3] for v in vs.views])
-    c = np.array(info["sphere_centre"])
-    assert info["sphere_radius"] < np.linalg.norm(cams - c, axis=1).min()
-    assert info["sphere_radius"] <= 3.0 * max(info["view_radii"]) + 1e-9
-    assert any("leave the hull open" in w for w in info["warnings"])
+    c = info.sphere_centre
+    assert info.sphere_radius < np.linalg.norm(cams - c, axis=1).min()
+    assert info.sphere_radius <= 3.0 * max(info.view_radii) + 1e-9
+    assert any("leave the hull open" in w for w in info.warnings)
     assert inside_fraction(sc.solid, pts) < 0.01
 
 

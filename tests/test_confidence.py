@@ -159,6 +159,7 @@ def test_the_position_factor_trusts_a_box_and_not_a_plate_a_few_millimetres_thic
     """A millimetre of camera position error (which no view shows) halves a 5 mm plate's IoU and
     costs a 6 cm box almost nothing: the confidence's position factor says so, from the poses alone."""
     from stages.confidence import position_factor, position_spread
+    from stages.refine import CameraPrior
     from stages.geometry.poses import look_at
 
     c = np.array([0.6, 0.1, 0.05])
@@ -168,8 +169,8 @@ def test_the_position_factor_trusts_a_box_and_not_a_plate_a_few_millimetres_thic
     assert position_factor(position_spread(box, poses)) > 0.995
     assert 0.2 < position_factor(position_spread(plate, poses)) < 0.5
     # a tighter prior (a better-calibrated cell) trusts the plate more
-    prior = {f"v{i}": {"rotation_deg": 0.05, "shift": 0.0002} for i in range(3)}
-    assert position_factor(position_spread(plate, poses, {"camera_prior": prior})) > 0.85
+    prior = {f"v{i}": CameraPrior(rotation_deg=0.05, shift=0.0002) for i in range(3)}
+    assert position_factor(position_spread(plate, poses, prior)) > 0.85
 
 
 @pytest.mark.slow

@@ -20,6 +20,7 @@ from stages.formats.superquadric_file import superquadric_document
 from stages.geometry import superquadric as sq
 from stages.geometry.plane import horizontal
 from stages.geometry.poses import invert, make_transform, rot_x, rot_z
+from stages.geometry.rotations import matrix_from_rotvec
 from stages.geometry.solids import Box, Cylinder
 from stages.sim.grasp_judge import judge, judge_record, true_object
 
@@ -101,7 +102,7 @@ def test_the_separating_axis_test_never_misses_a_collision():
     boxes = G.gripper_boxes(PANDA, 0.05, 0.0)
     n_hits = 0
     for _ in range(300):
-        R = G.rotations_from_vectors(rng.normal(size=(1, 3)))[0]
+        R = matrix_from_rotvec(rng.normal(size=(1, 3)))[0]
         c = rng.normal(size=3) * 0.04
         q = surf @ R.T + c          # the superquadric in the gripper frame
         touched = any(np.all((q >= lo) & (q <= hi), axis=1).any() for lo, hi in boxes)

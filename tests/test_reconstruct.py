@@ -272,7 +272,7 @@ def test_hammer_lying_on_its_side_reconstructs_without_a_traceback(tmp_path):
     views = simulate_capture(scene_from_dict(scene), tmp_path / "cap")
     result = reconstruct_viewset(read_views(views))
     assert result.params.shape == (11,) and np.all(np.isfinite(result.params))
-    assert np.isfinite(result.refine_info["residual_px"]["rms_after"])
+    assert np.isfinite(result.refine_info.residual_px.rms_after)
 
 
 @pytest.mark.slow

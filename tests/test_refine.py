@@ -130,7 +130,7 @@ def test_refine_recovers_the_truth_from_a_perturbed_start(kind):
     xr, info = refine(start, views)
     ev = evaluate_params(xr, sc.solid, 500_000)
     assert ev["iou"] > 0.98, (kind, ev["iou"], info)
-    assert info["residual_px"]["rms_after"] < 0.5
+    assert info.residual_px.rms_after < 0.5
 
 
 def test_a_cut_off_view_does_not_shrink_the_result():
@@ -147,8 +147,8 @@ def test_a_cut_off_view_does_not_shrink_the_result():
 def test_options_are_recorded():
     sc, vs, masks, views = _views(thesis_table1("sphere"))
     xr, info = refine(np.array([1.1, 0.9, 1.0, 0.8, 1.2, 0.1, 0.2, 0.3, 0.05, 0.0, -0.05]), views, RefineOptions(max_evals=30))
-    assert info["options"]["max_evals"] == 30 and info["evaluations"] > 0
-    assert set(info["per_view_rms_px"]) == {"view_00", "view_01", "view_02"}
+    assert info.options.max_evals == 30 and info.evaluations > 0
+    assert set(info.per_view_rms_px) == {"view_00", "view_01", "view_02"}
 
 
 # --- camera corrections, their prior, the support plane, noisy masks -------------------------------
@@ -174,17 +174,17 @@ def test_camera_corrections_are_estimated_with_the_shape_and_reported_per_view()
     told = _rigid_error(vs, sc.solid.centre, 14)
     r = reconstruct_viewset(told, ReconstructOptions(), masks=masks)
     info = r.refine_info
-    assert set(info["camera_corrections"]) == {v.name for v in vs.views}
-    assert info["camera_prior_source"].startswith("default") and info["camera_prior"]["view_00"]["rotation_deg"] == pytest.approx(0.2)
+    assert set(info.camera_corrections) == {v.name for v in vs.views}
+    assert info.camera_prior_source.startswith("default") and info.camera_prior["view_00"].rotation_deg == pytest.approx(0.2)
     # the superquadric explains every silhouette from the corrected cameras, and not from the told ones
     from stages.confidence import view_overlap
 
-    fixed = [np.array(info["camera_corrections"][v.name]["world_from_camera"]) for v in vs.views]
+    fixed = list(info.world_from_camera([v.name for v in vs.views]))
     told_iou = [view_overlap(r.params, m, v.camera, v.world_from_camera)[0] for v, m in zip(told.views, masks)]
     fixed_iou = [view_overlap(r.params, m, v.camera, T)[0] for v, m, T in zip(told.views, masks, fixed)]
     print(f"\nview IoU from the told poses {np.round(told_iou, 4)}, from the corrected ones {np.round(fixed_iou, 4)}")
     assert min(fixed_iou) > 0.99 > min(told_iou)
-    assert max(c["angle_deg"] for c in info["camera_corrections"].values()) > 0.1
+    assert max(c.angle_deg for c in info.camera_corrections.values()) > 0.1
     shape = evaluate_params(np.concatenate([r.params[:8], sc.solid.centre]), sc.solid, 500_000)
     assert shape["iou"] >= 0.985
 
@@ -207,20 +207,20 @@ def test_the_pose_prior_comes_from_the_option_or_the_capture_calibration(tmp_pat
     vs.extra["capture"] = {"calibration": {"camera": "calibration/camera.json", "handeye": "calibration/handeye.json"}}
     write_views(tmp_path / "views.json", vs)
     r = reconstruct_viewset(read_views(tmp_path), ReconstructOptions(), masks=masks)
-    prior = r.refine_info["camera_prior"]["view_00"]
-    assert r.refine_info["camera_prior_source"].startswith("calibration")
-    assert prior["rotation_deg"] == pytest.approx(np.hypot(0.35, np.degrees(0.5 / cam.focal)), rel=1e-6)
-    assert prior["shift"] == pytest.approx(1.5)                      # the spread, in the capture's mm
-    assert r.carve_info["tolerance_px"] == pytest.approx(np.hypot(np.radians(0.35) * cam.focal, 0.5), rel=1e-6)
+    prior = r.refine_info.camera_prior["view_00"]
+    assert r.refine_info.camera_prior_source.startswith("calibration")
+    assert prior.rotation_deg == pytest.approx(np.hypot(0.35, np.degrees(0.5 / cam.focal)), rel=1e-6)
+    assert prior.shift == pytest.approx(1.5)                      # the spread, in the capture's mm
+    assert r.carve_info.tolerance_px == pytest.approx(np.hypot(np.radians(0.35) * cam.focal, 0.5), rel=1e-6)
     opt = ReconstructOptions()
     opt.refine = RefineOptions(pose_sigma=(0.5, 0.01))
     r = reconstruct_viewset(read_views(tmp_path), opt, masks=masks)
-    assert r.refine_info["camera_prior_source"] == "--pose-sigma"
-    assert r.refine_info["camera_prior"]["view_00"]["rotation_deg"] == pytest.approx(0.5)
+    assert r.refine_info.camera_prior_source == "--pose-sigma"
+    assert r.refine_info.camera_prior["view_00"].rotation_deg == pytest.approx(0.5)
     opt.refine = RefineOptions(poses=False)
     r = reconstruct_viewset(read_views(tmp_path), opt, masks=masks)
-    assert r.refine_info["camera_prior"] is None
-    assert all(c["angle_deg"] == 0 for c in r.refine_info["camera_corrections"].values())
+    assert r.refine_info.camera_prior is None
+    assert all(c.angle_deg == 0 for c in r.refine_info.camera_corrections.values())
 
 
 def test_the_superquadric_rests_on_the_support_plane():
@@ -260,8 +260,8 @@ def test_noisy_masks_do_not_make_the_refinement_retry():
 
         x0, _ = fit_points(carve_viewset(vs, masks=noisy)[0])
         x, info = refine(x0, views)
-        retried += len(info["starts_refined"]) > 1
-        assert info["residual_px"]["rms_after"] < 1.5 and info["residual_px"]["systematic_after"] < 0.5
+        retried += len(info.starts_refined) > 1
+        assert info.residual_px.rms_after < 1.5 and info.residual_px.systematic_after < 0.5
     assert retried == 0
 
 
@@ -280,13 +280,13 @@ def test_a_box_seen_by_disagreeing_cameras_is_polished_back_to_its_size():
     on = reconstruct_viewset(cap.views, ReconstructOptions(), masks=masks)
     o = ReconstructOptions()
     off = reconstruct_viewset(cap.views, dc_replace(o, refine=dc_replace(o.refine, polish_scale=0.0)), masks=masks)
-    assert on.refine_info["polished"] and not off.refine_info["polished"]
+    assert on.refine_info.polished and not off.refine_info.polished
     shape_on = accuracy_row(on.params, cap.scene.solid, 500_000)["shape_iou"]
     shape_off = accuracy_row(off.params, cap.scene.solid, 500_000)["shape_iou"]
     assert shape_on >= 0.978 and shape_on - shape_off >= 0.005
     cap, masks = confidence_case("one bad view", 0)       # a quarter of one silhouette lost
     bad = reconstruct_viewset(cap.views, ReconstructOptions(), masks=masks)
-    assert not bad.refine_info["polished"]
+    assert not bad.refine_info.polished
 
 
 def test_a_box_under_pose_error_reaches_its_sharp_corners_by_the_bounded_search():
@@ -305,14 +305,14 @@ def test_a_box_under_pose_error_reaches_its_sharp_corners_by_the_bounded_search(
     o = ReconstructOptions()
     on = reconstruct_viewset(cap.views, o, masks=masks)
     off = reconstruct_viewset(cap.views, dc_replace(o, refine=dc_replace(o.refine, bounded_search=False)), masks=masks)
-    assert on.refine_info["searched_twice"] and on.refine_info["solver"] == "dogbox"
-    assert not off.refine_info["searched_twice"] and off.refine_info["solver"] == "trf"
+    assert on.refine_info.searched_twice and on.refine_info.solver == "dogbox"
+    assert not off.refine_info.searched_twice and off.refine_info.solver == "trf"
     shape_on = accuracy_row(on.params, cap.scene.solid, 500_000)["shape_iou"]
     shape_off = accuracy_row(off.params, cap.scene.solid, 500_000)["shape_iou"]
     assert shape_on >= 0.99 and shape_off <= 0.965
     assert max(on.params[3:5]) < 0.02
     exact = reconstruct_viewset(cap.true_views, o, masks=cap.exact_masks)
-    assert not exact.refine_info["searched_twice"]
+    assert not exact.refine_info.searched_twice
 
 
 def test_support_of_a_superquadric_reaching_behind_the_camera_is_nan_not_huge():

@@ -99,7 +99,7 @@ def test_rigidly_displaced_cameras_keep_the_shape_and_bound_the_position(kind, s
     moved = ViewSet([View(v.name, v.camera, perturb_pose(v.world_from_camera, rng, 0.5, 0.01, sc.solid.centre, "rigid"))
                      for v in vs.views], vs.units)
     off, r = iou_of(sc, moved, masks)
-    turns = [c["angle_deg"] for c in r.refine_info["camera_corrections"].values()]
+    turns = [c.angle_deg for c in r.refine_info.camera_corrections.values()]
     assert max(turns) > 0.1  # the cameras were corrected, and the corrections are reported per view
     x = r.params.copy()
     x[8:11] = sc.solid.centre

@@ -763,21 +763,8 @@ def read_cloud(path, min_points=20):
     return pts, meta, viewpoints
 
 
-def read_ply(path, min_points=1):
-    """Read the vertices of a PLY file (ascii or binary): returns ((N, 3) float64, comments).
-
-    Raises ShapesilError naming the file for a missing/unreadable file, a malformed
-    header, missing x/y/z, fewer than ``min_points`` vertices, or non-finite values.
-    """
-    path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise ShapesilError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise ShapesilError(f"{path}: is a folder, expected a PLY file") from None
-    except OSError as exc:
-        raise _os_error(path, exc, "read") from None
+def _ply_header(raw, path):
+    """A PLY file's header: (format, [[element name, count, properties]], comments, the data after the header)."""
     end = raw.find(b"end_header")
     if not raw.startswith(b"ply") or end < 0:
         raise ShapesilError(f"{path}: not a PLY file (no 'ply' magic or no end_header)")
@@ -816,6 +803,11 @@ def read_ply(path, min_points=1):
             if pname in taken:
                 raise ShapesilError(f"{path}: PLY element {elements[-1][0]!r} declares property {pname!r} twice")
             elements[-1][2].append(prop)
+    return fmt, elements, comments, body
+
+
+def _ply_vertices(fmt, elements, body, path):
+    """The (N, 3) float64 x, y, z of the first element (``vertex``) from the data ``body``."""
     if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
         raise ShapesilError(f"{path}: unknown PLY format {fmt!r}")
     if not elements or elements[0][0] != "vertex":
@@ -843,6 +835,26 @@ def read_ply(path, min_points=1):
             raise ShapesilError(f"{path}: truncated PLY ({len(body)} bytes of vertex data, need {dtype.itemsize * count})")
         rec = np.frombuffer(body, dtype=dtype, count=count)
         pts = np.column_stack([rec[a].astype(np.float64) for a in "xyz"])
+    return pts
+
+
+def read_ply(path, min_points=1):
+    """Read the vertices of a PLY file (ascii or binary): returns ((N, 3) float64, comments).
+
+    Raises ShapesilError naming the file for a missing/unreadable file, a malformed
+    header, missing x/y/z, fewer than ``min_points`` vertices, or non-finite values.
+    """
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise ShapesilError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise ShapesilError(f"{path}: is a folder, expected a PLY file") from None
+    except OSError as exc:
+        raise _os_error(path, exc, "read") from None
+    fmt, elements, comments, body = _ply_header(raw, path)
+    pts = _ply_vertices(fmt, elements, body, path)
     finite = np.isfinite(pts).all(axis=1)
     if not finite.all():  # a depth camera writes NaN where it measured no depth: those points say nothing
         bad = int((~finite).sum())
