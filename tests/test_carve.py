@@ -20,6 +20,19 @@ def inside_fraction(solid, pts, margin=0.01):
     return solid.contains(c + (pts - c) * (1 + margin)).mean()
 
 
+def test_the_carve_record_holds_arrays_and_writes_the_files_record():
+    sc, vs, masks = capture(thesis_table1("cube"))
+    pts, info = carve_viewset(vs, masks=masks, support_plane=np.array([0, 0, 1.0, 10.0]))
+    assert isinstance(info.sphere_centre, np.ndarray) and info.sphere_centre.shape == (3,)
+    assert isinstance(info.support_plane, np.ndarray)
+    keys = ["sphere_centre", "sphere_radius", "sphere_growths", "view_radii", "unshrunk_points", "extreme_rays",
+            "tolerance_px", "misses", "extremes", "silhouettes", "support_plane", "views", "border_views", "options"]
+    doc = json.loads(json.dumps(info.to_json()))      # plain JSON: no arrays left in it
+    assert list(doc) == keys + ["warnings", "units", "time_s"]
+    assert doc["sphere_centre"] == info.sphere_centre.tolist() and doc["support_plane"] == [0, 0, 1.0, 10.0]
+    assert list(info.to_json(warnings=False)) == keys + ["units", "time_s"]   # reconstruct reports them itself
+
+
 def test_fibonacci_sphere_is_even():
     d = fibonacci_sphere(2000)
     assert np.allclose(np.linalg.norm(d, axis=1), 1)

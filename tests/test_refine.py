@@ -151,6 +151,35 @@ def test_options_are_recorded():
     assert set(info.per_view_rms_px) == {"view_00", "view_01", "view_02"}
 
 
+REFINE_RECORD_KEYS = [   # superquadric.json's fit.refine, as it has always been written
+    "method", "residual_px", "per_view_rms_px", "start", "starts_refined", "polished", "searched_twice", "solver",
+    "start_costs", "evaluations", "status", "message", "boundary_points", "view_coverage", "shallow_prior",
+    "support_plane", "camera_prior", "camera_prior_source", "camera_corrections", "camera_corrections_deg", "time_s",
+    "options"]
+
+
+def test_the_typed_record_holds_arrays_and_writes_the_files_record():
+    import json
+
+    sc, vs, masks, views = _views(thesis_table1("sphere"))
+    xr, info = refine(np.array([1.1, 0.9, 1.0, 0.8, 1.2, 0.1, 0.2, 0.3, 0.05, 0.0, -0.05]), views,
+                      RefineOptions(max_evals=30))
+    T = info.world_from_camera(["view_00", "view_02"])
+    assert isinstance(T, np.ndarray) and T.shape == (2, 4, 4) and np.allclose(T[:, 3], [0, 0, 0, 1])
+    doc = json.loads(json.dumps(info.to_json()))      # plain JSON: no arrays left in it
+    assert list(doc) == REFINE_RECORD_KEYS
+    assert list(doc["residual_px"]) == ["rms_before", "rms_after", "median_abs_after", "max_abs_after",
+                                        "systematic_after"]
+    c = doc["camera_corrections"]["view_02"]
+    assert list(c) == ["rotation_vector_deg", "angle_deg", "shift", "shift_length", "world_from_camera"]
+    assert np.array_equal(np.array(c["world_from_camera"]), T[1])
+    w = np.radians(c["rotation_vector_deg"])
+    assert c["angle_deg"] == pytest.approx(np.degrees(np.linalg.norm(w)))
+    assert doc["camera_corrections_deg"]["view_02"] == c["angle_deg"] == info.camera_corrections["view_02"].angle_deg
+    assert doc["camera_prior"]["view_00"] == {"rotation_deg": pytest.approx(0.2), "shift": info.camera_prior["view_00"].shift}
+    assert doc["residual_px"]["rms_after"] == info.residual_px.rms_after and doc["options"]["max_evals"] == 30
+
+
 # --- camera corrections, their prior, the support plane, noisy masks -------------------------------
 
 def _rigid_error(vs, centre, seed, deg=0.3, fraction=0.003):
