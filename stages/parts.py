@@ -540,10 +540,18 @@ def _selection_rule(opt, forced):
 @dataclass(frozen=True)
 class PartsGate:
     """Whether parts are asked for (``asked``: a carved cloud and not ``--parts 1``) and will be
-    tried (``try_parts``: forced, or the carved hull is concave), with the hull's ``concavity``."""
+    tried (``try_parts``: forced, or the carved hull is concave), with the hull's ``concavity``;
+    ``clearly_concave``: so concave that one superquadric will hardly be kept."""
     asked: bool
     try_parts: bool
     concavity: float | None
+    clearly_concave: bool = False   # forced, or the concavity is CLEARLY_CONCAVE times the threshold
+
+
+# a carved hull this many times deeper than --parts-concavity is hardly one superquadric's (test_parts' L:
+# 0.46, the threshold 0.04), while segmentation noise leaves a convex object's hull just
+# past the threshold (a standing cylinder, realistic: 0.053)
+CLEARLY_CONCAVE = 2.0
 
 
 def parts_gate(points, options=None):
@@ -553,7 +561,8 @@ def parts_gate(points, options=None):
     if points is None or forced == 1:
         return PartsGate(False, False, None)
     conc = hull_concavity(points)
-    return PartsGate(True, forced is not None or conc >= opt.concavity, conc)
+    return PartsGate(True, forced is not None or conc >= opt.concavity, conc,
+                     forced is not None or conc >= CLEARLY_CONCAVE * opt.concavity)
 
 
 def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_options=None, plane=None,
