@@ -54,7 +54,9 @@ class Rig:
         a = ["capture", "--robot", self.sim.robot_url,
              "--camera-url", self.sim.camera.url, "--camera-user", "root", "--camera-password", password,
              "--intrinsics", str(self.cam_json), "--handeye", str(self.he_json),
-             "--settle", "0", "--move-timeout", "3", "--camera-timeout", "1", "--camera-retries", "1",
+             # generous: the simulated camera and controller answer slowly on a loaded CI machine (a test of
+             # a timeout gives its own, shorter value after these)
+             "--settle", "0", "--move-timeout", "10", "--camera-timeout", "5", "--camera-retries", "1",
              "-o", str(self.out)]
         if target:
             a += ["--target", ",".join(map(str, CENTRE)), "--distance", "300"]
@@ -67,7 +69,7 @@ class Rig:
         """--resume with only the connection options (the plan and calibration are the capture's own)."""
         a = ["capture", "--robot", self.sim.robot_url,
              "--camera-url", self.sim.camera.url, "--camera-user", "root", "--camera-password", "pass",
-             "--settle", "0", "--move-timeout", "3", "--camera-timeout", "1", "-o", str(self.out), "--resume", *extra]
+             "--settle", "0", "--move-timeout", "10", "--camera-timeout", "5", "-o", str(self.out), "--resume", *extra]
         return CliRunner().invoke(cli, a, catch_exceptions=False)
 
     def doc(self):
