@@ -248,3 +248,27 @@ def test_quality_block_of_several_parts_is_the_unions_agreement():
     assert min(body["view_recall"].values()) < min(both["view_recall"].values()) - 0.02
     # one part as a stack of one: the very same block
     assert quality_block(X[:1], masks, views) == body
+
+
+def test_the_several_part_fit_recovers_a_known_calibration():
+    """bench/confidence_fit.py's Platt fit for results of several parts (issue 19): on rows whose outcome
+    follows P(IoU >= 0.9) = 1 / (1 + exp(-(A + B z))) with A = -1.5, B = 0.6, it recovers A and B (the
+    ridge pulls the slope in a little), and the one-part logit it is given is confidence.logit_from's."""
+    import importlib.util
+    import math
+
+    from stages import confidence as cf
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "confidence_fit.py"
+    spec = importlib.util.spec_from_file_location("confidence_fit", path)
+    fit = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fit)
+    rng = np.random.default_rng(5)
+    z = rng.normal(0.0, 3.0, 4000)
+    hit = rng.random(4000) < 1 / (1 + np.exp(-(-1.5 + 0.6 * z)))
+    rows = [{"logit": float(v), "iou": 0.95 if h else 0.5} for v, h in zip(z, hit)]
+    a, b = fit.fit_parts_model(rows)
+    assert abs(a + 1.5) < 0.15 and abs(b - 0.6) < 0.06
+    f = {"worst_recall": 0.97, "second_worst_view_iou": 0.95, "camera_correction_ratio": 0.5, "views": 3,
+         "view_coverage": 1.0, "position_spread": 0.0}
+    assert math.isclose(1 / (1 + math.exp(-cf.logit_from(f))), cf.confidence_from(f), rel_tol=1e-12)
