@@ -529,6 +529,26 @@ def _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, prune)
     return X, e, bic(outline_residuals(X, silhouettes), 11 * len(X)), rinfo
 
 
+def rule_step(best, cand, opt, forced, misses, fewer_slack=0.0):
+    """One step of the model-selection rule: ``(best, misses)`` after weighing the candidate
+    ``cand`` = (parts (K, 11), disagreement, BIC) against ``best`` (the same triple).
+
+    Forced (``--parts N``): a candidate of N parts replaces the best. Auto: fewer parts that
+    agree as well (within ``fewer_slack``) win, as many that agree better win, more parts win
+    only when the disagreement falls by ``opt.gain`` of its value and by ``opt.gain_abs`` and
+    the BIC prefers them; ``misses`` counts the steps since more parts last helped."""
+    X, ek, bk = cand
+    if forced:
+        return (cand if len(X) == forced else best), misses
+    if len(X) < len(best[0]) and ek <= best[1] + fewer_slack:
+        return cand, misses + 1
+    if len(X) == len(best[0]) and ek < best[1]:
+        return cand, misses + 1
+    if len(X) > len(best[0]) and ek <= best[1] * (1 - opt.gain) and best[1] - ek >= opt.gain_abs and bk < best[2]:
+        return cand, 0
+    return best, misses + 1
+
+
 def _selection_rule(opt, forced):
     if forced:
         return f"forced: --parts {forced}"
@@ -608,19 +628,8 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
             break
         ek, how, X, bk = min(cands, key=lambda c: c[0])
         last = X
-        if forced:
-            if len(X) == forced:
-                best = (X, ek, bk)
-            continue
-        if len(X) < len(best[0]) and ek <= best[1] + 0.25 * opt.gain_abs:  # pruned back, agrees as well: simpler
-            best, misses = (X, ek, bk), misses + 1
-        elif len(X) == len(best[0]) and ek < best[1]:  # as many parts as the best, and agreeing better
-            best, misses = (X, ek, bk), misses + 1
-        elif (len(X) > len(best[0]) and ek <= best[1] * (1 - opt.gain) and best[1] - ek >= opt.gain_abs
-              and bk < best[2]):
-            best, misses = (X, ek, bk), 0
-        else:
-            misses += 1
+        # pruned back to fewer parts: as well within a quarter of the absolute margin (the pruning's tolerance)
+        best, misses = rule_step(best, (X, ek, bk), opt, forced, misses, fewer_slack=0.25 * opt.gain_abs)
     if forced and len(best[0]) != forced:
         raise ShapesilError(f"--parts {forced}: found no start of {forced} parts in the visual hull "
                             f"(tried up to {max((t['parts'] for t in tried), default=1)})")

@@ -55,7 +55,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
@@ -63,7 +63,7 @@ from scipy.spatial import ConvexHull, QhullError, cKDTree
 from stages.errors import ShapesilError
 from stages.fit_surface import distance_terms
 from stages.geometry import superquadric as sq
-from stages.parts import PartsDecision, PartsOptions, VoxelHull, bic, hull_pieces
+from stages.parts import PartsDecision, PartsOptions, VoxelHull, bic, hull_pieces, rule_step
 
 log = logging.getLogger("shapesil")
 
@@ -321,7 +321,6 @@ def choose_cloud_parts(points, x1, kind, fit_one, options=None, progress=None, c
         ``parts`` (K, 11) and ``info`` (the ``fit.parts`` block: rule, every candidate, the choice).
     """
     opt = options or PartsOptions()
-    say = progress or (lambda message: None)
     t0 = time.perf_counter()
     forced = opt.count()
     one = np.asarray(x1, float)[None]
@@ -332,67 +331,101 @@ def choose_cloud_parts(points, x1, kind, fit_one, options=None, progress=None, c
         info.update(chosen=1, reason="forced")
         return PartsDecision(one, info)
     P = np.asarray(points, float)
-    max_k = forced or opt.max_parts
-    if kind == "hull":
-        info["concavity"] = conc = cloud_concavity(P)
-        if forced is None and conc < opt.concavity:
-            info.update(chosen=1, reason=f"the hull cloud is convex (concavity {conc:.3f} < {opt.concavity:g})",
-                        time_s=time.perf_counter() - t0)
-            return PartsDecision(one, info)
-        # a ray the carve shrank all the way lands on the sphere's centre: many copies of one point that is on
-        # no surface; each point counts once
-        P = np.unique(P, axis=0)
-        hull = hull_occupancy(P, min(opt.voxels, CLOUD_VOXELS), centre)
-        centres = _grid_centres(hull)
-        scale = hull.size
-        S = P
+    scoring = (_hull_scoring(P, opt, forced, centre, info) if kind == "hull"
+               else _surface_scoring(P, one, opt, forced, info))
+    if scoring is None:   # the gate: one part, and why, is in info
+        info["time_s"] = time.perf_counter() - t0
+        return PartsDecision(one, info)
+    best, tried, fits = _search_counts(one, scoring, fit_one, opt, forced, progress or (lambda message: None))
+    if forced and len(best[0]) != forced:
+        raise ShapesilError(f"--parts {forced}: the cloud gave no {forced} parts (tried up to "
+                            f"{max((t.get('parts', 1) for t in tried), default=1)})")
+    n = len(best[0])
+    info.update(chosen=n, tried=tried, fits=fits, time_s=time.perf_counter() - t0, **scoring.pieces_info,
+                reason="forced" if forced else ("one superquadric explains the cloud as well" if n == 1
+                                                else f"{n} parts agree clearly better"))
+    log.info("parts (cloud): %d chosen (%s; tried %s), %.0f ms", n, info["reason"],
+             ", ".join(f"{t['parts']}: {t['disagreement']:.3f}" for t in tried if "parts" in t), 1000 * info["time_s"])
+    return PartsDecision(best[0], info)
 
-        def disagree(X):
-            return _hull_disagreement(X, hull, centres)
 
-        partitions = hull_pieces(hull, max_k, 1.01 if forced else opt.split_convexity)   # forced: cut any piece
-        pieces_info = {"voxel_size": hull.size, "filled_voxels": int(hull.occupied.sum())}
+@dataclass
+class _Scoring:
+    """How a kind of cloud scores candidate parts: the disagreement of (K, 11) parts, the
+    partitions of the cloud for each number of pieces, the points' owners under a partition,
+    the points the BIC is taken on (``S``) and its distance scale, what the info records, and
+    the points the parts are fitted to (a hull cloud's once each)."""
+    disagree: object
+    partitions: list
+    labels_of: object
+    S: np.ndarray
+    scale: float
+    pieces_info: dict
+    points: np.ndarray
 
-        def labels_of(part_list):
-            owner = np.concatenate([np.full(len(p), k) for k, p in enumerate(part_list)])
-            tree = cKDTree(hull.centres(np.concatenate(part_list)))
-            return owner[tree.query(P)[1]]
-    else:
-        S, nb, spacing, noise = clean_sample(P)
-        tau = 3.0 * noise + 0.5 * spacing
-        scale = max(noise, 1e-12)
-        pieces_info = {"tau": tau, "noise": noise, "spacing": spacing, "scored_points": int(len(S))}
 
-        def disagree(X):
-            return float(np.mean(unexplained(union_distance(X, S)[0], tau, nb)))
+def _hull_scoring(P, opt, forced, centre, info):
+    """The hull kind's ``_Scoring``, or None (recorded in ``info``) when the gate keeps one part."""
+    info["concavity"] = conc = cloud_concavity(P)
+    if forced is None and conc < opt.concavity:
+        info.update(chosen=1, reason=f"the hull cloud is convex (concavity {conc:.3f} < {opt.concavity:g})")
+        return None
+    # a ray the carve shrank all the way lands on the sphere's centre: many copies of one point that is on
+    # no surface; each point counts once
+    P = np.unique(P, axis=0)
+    hull = hull_occupancy(P, min(opt.voxels, CLOUD_VOXELS), centre)
+    centres = _grid_centres(hull)
 
-        e1 = disagree(one)
-        info["unexplained"] = e1
-        if forced is None and e1 < opt.gain_abs:
-            info.update(chosen=1, reason=f"one part leaves {e1:.3f} of the points unexplained (< --parts-gain-abs "
-                                         f"{opt.gain_abs:g}: no second part could pass the rule)", **pieces_info,
-                        time_s=time.perf_counter() - t0)
-            return PartsDecision(one, info)
-        partitions = surface_pieces(S, tau, max_k, forced=bool(forced))
-        tree_s = cKDTree(S)
+    def labels_of(part_list):
+        owner = np.concatenate([np.full(len(p), k) for k, p in enumerate(part_list)])
+        tree = cKDTree(hull.centres(np.concatenate(part_list)))
+        return owner[tree.query(P)[1]]
 
-        def labels_of(part_list):
-            owner = np.empty(len(S), int)
-            for k, p in enumerate(part_list):
-                owner[p] = k
-            return owner[tree_s.query(P)[1]]
+    return _Scoring(lambda X: _hull_disagreement(X, hull, centres),
+                    hull_pieces(hull, forced or opt.max_parts, 1.01 if forced else opt.split_convexity),  # forced: cut any piece
+                    labels_of, P, hull.size, {"voxel_size": hull.size, "filled_voxels": int(hull.occupied.sum())}, P)
+
+
+def _surface_scoring(P, one, opt, forced, info):
+    """The surface kind's ``_Scoring``, or None (recorded in ``info``) when the gate keeps one part."""
+    S, nb, spacing, noise = clean_sample(P)
+    tau = 3.0 * noise + 0.5 * spacing
+    pieces_info = {"tau": tau, "noise": noise, "spacing": spacing, "scored_points": int(len(S))}
+
+    def disagree(X):
+        return float(np.mean(unexplained(union_distance(X, S)[0], tau, nb)))
+
     e1 = disagree(one)
-    best = (one, e1, _robust_bic(union_distance(one, S)[0], scale, 1))
+    info["unexplained"] = e1
+    if forced is None and e1 < opt.gain_abs:
+        info.update(chosen=1, reason=f"one part leaves {e1:.3f} of the points unexplained (< --parts-gain-abs "
+                                     f"{opt.gain_abs:g}: no second part could pass the rule)", **pieces_info)
+        return None
+    tree_s = cKDTree(S)
+
+    def labels_of(part_list):
+        owner = np.empty(len(S), int)
+        for k, p in enumerate(part_list):
+            owner[p] = k
+        return owner[tree_s.query(P)[1]]
+
+    return _Scoring(disagree, surface_pieces(S, tau, forced or opt.max_parts, forced=bool(forced)), labels_of, S,
+                    max(noise, 1e-12), pieces_info, P)
+
+
+def _search_counts(one, sc, fit_one, opt, forced, say):
+    """Fit K = 2, 3, ... pieces of the cloud and weigh each by ``parts.rule_step``; returns
+    (best (parts, disagreement, BIC), every candidate tried, the number of fits)."""
+    e1 = sc.disagree(one)
+    best = (one, e1, _robust_bic(union_distance(one, sc.S)[0], sc.scale, 1))
     tried = [{"parts": 1, "disagreement": e1, "bic": best[2]}]
     misses, fits = 0, 0
-    for k in range(2, max_k + 1):
-        if misses >= 2:
-            break
-        start = partitions[k - 1] if k - 1 < len(partitions) else None
-        if start is None:
+    for k in range(2, (forced or opt.max_parts) + 1):
+        start = sc.partitions[k - 1] if k - 1 < len(sc.partitions) else None
+        if misses >= 2 or start is None:
             break
         try:
-            X, _, n_fit = fit_assigned(P, labels_of(start), fit_one, keep=bool(forced))
+            X, _, n_fit = fit_assigned(sc.points, sc.labels_of(start), fit_one, keep=bool(forced))
         except (ShapesilError, ArithmeticError, np.linalg.LinAlgError) as e:
             # a piece too small or too odd for its fit (the surface fit's volume term overflows on a blob's
             # fragment): this count has no candidate
@@ -402,33 +435,12 @@ def choose_cloud_parts(points, x1, kind, fit_one, options=None, progress=None, c
             misses += 1
             continue
         fits += n_fit
-        ek = disagree(X)
-        bk = _robust_bic(union_distance(X, S)[0], scale, len(X))
+        ek = sc.disagree(X)
+        bk = _robust_bic(union_distance(X, sc.S)[0], sc.scale, len(X))
         tried.append({"pieces": k, "parts": len(X), "disagreement": ek, "bic": bk})
         say(f"parts: {k} pieces -> {len(X)} parts, disagreement {ek:.3f}")
-        if forced:
-            if len(X) == forced:
-                best = (X, ek, bk)
-            continue
-        if len(X) < len(best[0]) and ek <= best[1]:
-            best, misses = (X, ek, bk), misses + 1
-        elif len(X) == len(best[0]) and ek < best[1]:
-            best, misses = (X, ek, bk), misses + 1
-        elif (len(X) > len(best[0]) and ek <= best[1] * (1 - opt.gain) and best[1] - ek >= opt.gain_abs
-              and bk < best[2]):
-            best, misses = (X, ek, bk), 0
-        else:
-            misses += 1
-    if forced and len(best[0]) != forced:
-        raise ShapesilError(f"--parts {forced}: the cloud gave no {forced} parts (tried up to "
-                            f"{max((t.get('parts', 1) for t in tried), default=1)})")
-    n = len(best[0])
-    info.update(chosen=n, tried=tried, fits=fits, time_s=time.perf_counter() - t0, **pieces_info,
-                reason="forced" if forced else ("one superquadric explains the cloud as well" if n == 1
-                                                else f"{n} parts agree clearly better"))
-    log.info("parts (cloud): %d chosen (%s; tried %s), %.0f ms", n, info["reason"],
-             ", ".join(f"{t['parts']}: {t['disagreement']:.3f}" for t in tried if "parts" in t), 1000 * info["time_s"])
-    return PartsDecision(best[0], info)
+        best, misses = rule_step(best, (X, ek, bk), opt, forced, misses)
+    return best, tried, fits
 
 
 def fit_cloud_parts(points, x, kind, meta, block, options, fit_options=None, surface_options=None, viewpoints=None,

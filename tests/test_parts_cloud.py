@@ -44,7 +44,7 @@ ONE_PART = {
 def carve(views, masks, plane=None):
     outlines, poses, _ = prepare_outlines(views, CarveOptions(), masks)
     points, info = carve_outlines(outlines, poses, CarveOptions(), plane=plane, exact=True)
-    return points, info["sphere_centre"]
+    return points, info.sphere_centre
 
 
 def suite_hull(seed, family, views=5):
@@ -229,7 +229,7 @@ def test_parts_3_forces_three_even_on_a_box(tmp_path):
     outlines, poses, _ = prepare_outlines(views, CarveOptions(), [render_silhouette(sc.solid, sc.camera, T)
                                                                   for _, T in sc.poses])
     points, info = carve_outlines(outlines, poses, CarveOptions(), exact=True)
-    write_ply(tmp_path / "box.ply", points, [cloud_comment({**info, "units": "m"})])
+    write_ply(tmp_path / "box.ply", points, [cloud_comment(info, units="m")])
     r = CliRunner().invoke(cli, ["fit", str(tmp_path / "box.ply"), "--parts", "3", "-o", str(tmp_path / "three.json")])
     assert r.exit_code == 0, r.output
     doc = json.loads((tmp_path / "three.json").read_text())
