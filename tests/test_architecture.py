@@ -193,3 +193,18 @@ def test_fit_path_imports_no_robot_or_plotting_stack(product):
             "if m in sys.modules]; print(','.join(heavy))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=PROJECT)
     assert out.stdout.strip() == ""
+
+
+def test_no_product_function_is_longer_than_80_lines():
+    """Issue 21: a function that solves, retries, polishes and searches in one body is split by job.
+    Product code only (the simulators and test equipment in stages/sim are apart): at most 80 lines from
+    its ``def`` to its last line, docstring included."""
+    root = PROJECT
+    long = []
+    for path in sorted([*root.joinpath("stages").rglob("*.py"), *root.joinpath("shapesil_cli").rglob("*.py")]):
+        if "sim" in path.relative_to(root).parts:
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.end_lineno - node.lineno >= 80:
+                long.append(f"{path.relative_to(root)}::{node.name} ({node.end_lineno - node.lineno + 1} lines)")
+    assert not long, long
