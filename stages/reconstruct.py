@@ -140,6 +140,13 @@ def refine_on_views(x_thesis, masks, views, opt, plane=None, calibration=None, p
     ``parts.choose_parts``) or None, quality or None, warnings, timings)."""
     t = {}
     x, refine_info, parts_info = x_thesis, None, None
+    diverged = opt.do_refine and points is not None and fit_diverged(x_thesis, points)
+    start_note = None
+    if diverged:   # the refinement could only shrink a superquadric metres across towards the silhouettes
+        x = cloud_box(points)
+        start_note = (f"the thesis fit diverged (sizes {', '.join(f'{v:.3g}' for v in x_thesis[:3])} for a cloud "
+                      f"{2 * _cloud_radius(points):.3g} across): the refinement started from the carved cloud's "
+                      "principal box instead")
     if plane is not None:
         x = rest_on_plane(x, plane)
     X = None
@@ -178,19 +185,46 @@ def refine_on_views(x_thesis, masks, views, opt, plane=None, calibration=None, p
         raise ShapesilError(f"--parts {opt.parts.parts}: several parts are fitted on the silhouettes; "
                             "it needs the refinement (drop --no-refine)")
     X = _canonical(x, plane)[None] if X is None else _largest_first([_canonical(xk, None) for xk in X])
-    quality, warnings = None, []
+    quality, warnings = None, [start_note] if start_note else []
     if opt.quality:
         t0 = time.perf_counter()
         poses = [v.world_from_camera for v in views]
         if len(X) == 1 and refine_info and refine_info.camera_corrections:
             poses = list(refine_info.world_from_camera([v.name for v in views]))
         quality = quality_block(X[0] if len(X) == 1 else X, masks, views, poses=poses, refine_info=refine_info)
-        warnings = quality_warnings(quality)
+        warnings += quality_warnings(quality)
         t["quality"] = time.perf_counter() - t0
         log.info("quality: worst view %s at IoU %.3f, coverage %.2f, confidence %.2f (%.0f ms)",
                  quality["worst_view"], quality["worst_view_iou"], quality["view_coverage"], quality["confidence"],
                  1000 * t["quality"])
     return X, refine_info, parts_info, quality, warnings, t
+
+
+def _cloud_radius(points):
+    P = np.asarray(points, float)
+    return float(np.linalg.norm(P - P.mean(axis=0), axis=1).max())
+
+
+def fit_diverged(x, points):
+    """Whether the fit ``x`` (11,) left the carved cloud (N, 3) behind: a size, or its centre's
+    distance from the cloud's centroid, over twice the cloud's radius (a thin hammer's 12 mm
+    handle drove the thesis fit to a3 = 23 m)."""
+    r = _cloud_radius(points)
+    c = np.asarray(points, float).mean(axis=0)
+    return bool(not np.all(np.isfinite(x)) or np.max(x[0:3]) > 2 * r or np.linalg.norm(x[8:11] - c) > 2 * r)
+
+
+def cloud_box(points):
+    """(11,) the rounded box (exponents 0.5) on the cloud's principal axes, its half-sizes and centre
+    the points' extent along them: a start that spans the carved hull (its corners rounded off)."""
+    P = np.asarray(points, float)
+    c = P.mean(axis=0)
+    _, vecs = np.linalg.eigh(np.cov((P - c).T))
+    if np.linalg.det(vecs) < 0:
+        vecs[:, 0] = -vecs[:, 0]
+    local = (P - c) @ vecs
+    lo, hi = local.min(axis=0), local.max(axis=0)
+    return sq.from_pose(np.maximum(0.5 * (hi - lo), 1e-6), np.array([0.5, 0.5]), vecs, c + vecs @ (0.5 * (lo + hi)))
 
 
 def _canonical(x, plane):

@@ -147,3 +147,25 @@ def test_forced_counts_and_the_file(tmp_path):
     r = runner.invoke(cli, ["reconstruct", str(tmp_path / "cap"), "-o", str(tmp_path / "bad"), "--parts", "two"])
     assert r.exit_code == 2 and "expected 'auto' or a whole number" in r.output
     assert not (tmp_path / "bad").exists()
+
+
+def test_a_diverged_thesis_fit_is_replaced_by_the_clouds_box():
+    """A thin hammer's 12 mm handle drove the thesis fit to a3 = 23.6 m (bench_parts tuning seed 2), and the
+    refinement, started there, ended 9.8 m across with every view's IoU 0; now such a fit is caught and the
+    refinement starts from the carved cloud's principal box (seed 2: union IoU 0 -> 0.441, one part)."""
+    from stages.geometry.superquadric import inside_outside
+    from stages.reconstruct import cloud_box, fit_diverged
+
+    rng = np.random.default_rng(3)
+    R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    pts = (rng.uniform(-1, 1, (3000, 3)) * [0.12, 0.012, 0.03]) @ R.T + [0.5, 0.1, 0.03]
+    good = sq.from_pose(np.array([0.12, 0.012, 0.03]), np.array([0.1, 0.1]), R, np.array([0.5, 0.1, 0.03]))
+    assert not fit_diverged(good, pts)
+    assert fit_diverged(np.r_[0.0435, 0.0169, 23.56, good[3:]], pts)
+    assert fit_diverged(np.r_[good[:8], 0.5, 0.1, 3.0], pts)          # a centre far from the cloud
+    assert fit_diverged(np.r_[np.nan, good[1:]], pts)
+    box = cloud_box(pts)
+    assert sorted(box[0:3]) == pytest.approx(sorted([0.12, 0.012, 0.03]), rel=0.02)
+    assert box[8:11] == pytest.approx([0.5, 0.1, 0.03], abs=0.003)
+    # it spans the cloud: every point within the box grown by the rounding of its corners (3^(e/2), e = 0.5)
+    assert np.all(inside_outside(box, pts) ** 0.25 <= 3 ** 0.25 + 1e-9)
