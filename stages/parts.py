@@ -124,7 +124,14 @@ def hull_concavity(points):
         hull = ConvexHull(S)
     except QhullError:
         return 0.0
-    depth = -(P @ hull.equations[:, :3].T + hull.equations[:, 3]).max(axis=1)
+    # the depths in blocks of points: the whole (N, facets) matrix at once cost more in fresh memory than in
+    # arithmetic (11 of a 110 ms one-part fit of a 2000-point carved cloud)
+    A, b = np.ascontiguousarray(hull.equations[:, :3].T), hull.equations[:, 3]
+    depth = np.empty(len(P))
+    for i in range(0, len(P), 256):
+        M = P[i:i + 256] @ A
+        M += b
+        depth[i:i + 256] = -M.max(axis=1)
     return float(np.percentile(np.maximum(depth, 0.0), 95) / scale)
 
 

@@ -63,7 +63,7 @@ from scipy.spatial import ConvexHull, QhullError, cKDTree
 from stages.errors import ShapesilError
 from stages.fit_surface import distance_terms
 from stages.geometry import superquadric as sq
-from stages.parts import PartsDecision, PartsOptions, VoxelHull, bic, hull_pieces, rule_step
+from stages.parts import PartsDecision, PartsOptions, VoxelHull, bic, hull_concavity, hull_pieces, rule_step
 
 log = logging.getLogger("shapesil")
 
@@ -97,29 +97,6 @@ def union_distance(X, points):
 
 def _robust_bic(d, scale, n_parts):
     return bic(np.asarray(d) / max(scale, 1e-300), 11 * n_parts)
-
-
-def cloud_concavity(points, block=256):
-    """``parts.hull_concavity`` of the (N, 3) cloud (the same subsample, hull and percentile), its depths
-    computed in blocks of points: the whole (N, facets) matrix at once costs more in fresh memory than in
-    arithmetic (11 of a 110 ms one-part fit of a 2000-point carved cloud)."""
-    P = np.asarray(points, float)
-    c = P.mean(axis=0)
-    scale = float(np.sqrt(((P - c) ** 2).sum(axis=1).mean()))
-    if len(P) < 5 or scale <= 0:
-        return 0.0
-    S = P if len(P) <= 500 else P[np.random.default_rng(0).choice(len(P), 500, replace=False)]
-    try:
-        hull = ConvexHull(S)
-    except QhullError:
-        return 0.0
-    A, b = np.ascontiguousarray(hull.equations[:, :3].T), hull.equations[:, 3]
-    depth = np.empty(len(P))
-    for i in range(0, len(P), block):
-        M = P[i:i + block] @ A
-        M += b
-        depth[i:i + block] = -M.max(axis=1)
-    return float(np.percentile(np.maximum(depth, 0.0), 95) / scale)
 
 
 # --- the hull cloud: its occupancy grid ----------------------------------------------------------------
@@ -366,7 +343,7 @@ class _Scoring:
 
 def _hull_scoring(P, opt, forced, centre, info):
     """The hull kind's ``_Scoring``, or None (recorded in ``info``) when the gate keeps one part."""
-    info["concavity"] = conc = cloud_concavity(P)
+    info["concavity"] = conc = hull_concavity(P)
     if forced is None and conc < opt.concavity:
         info.update(chosen=1, reason=f"the hull cloud is convex (concavity {conc:.3f} < {opt.concavity:g})")
         return None

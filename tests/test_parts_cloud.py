@@ -26,8 +26,8 @@ from stages.formats.fileformats import read_cloud, write_ply
 from stages.formats.solid_file import solid_from_dict
 from stages.formats.viewset import View, ViewSet
 from stages.geometry import superquadric as sq
-from stages.parts import PartsOptions, hull_concavity
-from stages.parts_cloud import choose_cloud_parts, cloud_concavity, hull_occupancy, surface_pieces
+from stages.parts import PartsOptions
+from stages.parts_cloud import choose_cloud_parts, hull_occupancy, surface_pieces
 from stages.sim.depth_camera import camera_at, case_cloud, depth_case, depth_cloud, write_depth_ply
 from stages.sim.parts_suite import ideal_capture
 from stages.sim.scene_suite import centred_orthogonal
@@ -112,13 +112,6 @@ def test_a_star_shaped_cloud_fills_to_its_solid():
     truth = (q ** 2).sum(axis=1) <= 1
     occ = hull.occupied.ravel()
     assert (occ & truth).sum() / (occ | truth).sum() > 0.85
-
-
-def test_the_gate_is_the_views_paths_concavity():
-    rng = np.random.default_rng(2)
-    for points in (rng.normal(size=(2000, 3)), np.concatenate([rng.random((900, 3)) * [0.15, 0.04, 0.04],
-                                                               rng.random((700, 3)) * [0.04, 0.04, 0.15]])):
-        assert cloud_concavity(points) == hull_concavity(points)
 
 
 def test_an_L_of_points_is_cut_into_its_two_bars():
