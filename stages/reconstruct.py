@@ -140,9 +140,9 @@ def refine_on_views(x_thesis, masks, views, opt, plane=None, calibration=None, p
     ``parts.choose_parts``) or None, quality or None, warnings, timings)."""
     t = {}
     x, refine_info, parts_info = x_thesis, None, None
-    diverged = opt.do_refine and points is not None and fit_diverged(x_thesis, points)
     start_note = None
-    if diverged:   # the refinement could only shrink a superquadric metres across towards the silhouettes
+    if opt.do_refine and points is not None and fit_diverged(x_thesis, points):
+        # the refinement could only shrink a superquadric metres across towards the silhouettes
         x = cloud_box(points)
         start_note = (f"the thesis fit diverged (sizes {', '.join(f'{v:.3g}' for v in x_thesis[:3])} for a cloud "
                       f"{2 * _cloud_radius(points):.3g} across): the refinement started from the carved cloud's "
