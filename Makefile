@@ -29,7 +29,7 @@ demo: $(STAMP) ## Reconstruct the bundled sample capture and evaluate it against
 	$(BIN)/shapesil evaluate $(OUT)/demo/superquadric.json --truth sample_data/box/truth.json
 
 test: $(STAMP) ## Run the whole test suite (the command CI runs), on two processes
-	$(BIN)/pytest -q -n 2
+	$(BIN)/pytest -q -n 2 --dist loadfile
 
 WHEEL_VENV := .venv-wheel
 test-installed: ## Build a wheel, install it into a fresh venv and run the README's blocks and --config there
@@ -41,7 +41,7 @@ test-installed: ## Build a wheel, install it into a fresh venv and run the READM
 	SHAPESIL_EXPECT_INSTALLED=1 $(WHEEL_VENV)/bin/python -P -m pytest -q -p no:cacheprovider tests/test_readme.py
 
 test-fast: $(STAMP) ## Run the tests not marked slow
-	$(BIN)/pytest -q -n 2 -m "not slow"
+	$(BIN)/pytest -q -n 2 --dist loadfile -m "not slow"
 
 bench: $(STAMP) ## Run every benchmark in bench/ (medians, ratios)
 	for b in bench/bench_*.py; do echo "== $$b"; $(BIN)/python $$b; done
