@@ -74,7 +74,7 @@ from stages.errors import ShapesilError
 from stages.fit import local_rotation
 from stages.geometry import superquadric as sq
 from stages.geometry.masks import mask_iou
-from stages.geometry.outline import outline_points
+from stages.geometry.outline import outline_points, support_with_grad
 from stages.geometry.poses import invert
 from stages.geometry.rasterize import fill_polygons
 from stages.geometry.rotations import matrix_from_rotvec
@@ -387,36 +387,7 @@ def _bridge_concavities(m, border, hull, camera, concavity_px):
     return np.concatenate([pts] + chords) if chords else pts
 
 
-# --- the superquadric's support ----------------------------------------------------
-
-def support_with_grad(m, a, e):
-    """Support h(m) of the local superquadric and its derivatives.
-
-    m (N, 3) local normals. Returns h (N,), dh/dm = the support point X* (N, 3),
-    dh/da (N, 3), dh/de (N, 2).
-    """
-    e1, e2 = e
-    q1, q2 = 2.0 / (2.0 - e1), 2.0 / (2.0 - e2)
-    am = np.maximum(np.abs(m), _TINY)
-    sm = np.where(m < 0, -1.0, 1.0)
-    lx, ly, lz = np.log(am[:, 0] * a[0]), np.log(am[:, 1] * a[1]), np.log(am[:, 2] * a[2])
-    la = np.logaddexp(q2 * lx, q2 * ly) / q2
-    Lh = np.logaddexp(q1 * la, q1 * lz) / q1
-    tx, ty = np.exp(q2 * (lx - la)), np.exp(q2 * (ly - la))
-    s1, s1z = np.exp(q1 * (la - Lh)), np.exp(q1 * (lz - Lh))
-    h = np.exp(Lh)
-    gx, gy, gz = s1 * tx, s1 * ty, s1z  # d Lh / d log|m_k|
-    X = np.empty_like(m)
-    X[:, 0] = h * gx / am[:, 0] * sm[:, 0]
-    X[:, 1] = h * gy / am[:, 1] * sm[:, 1]
-    X[:, 2] = h * gz / am[:, 2] * sm[:, 2]
-    da = np.empty_like(m)
-    da[:, 0], da[:, 1], da[:, 2] = h * gx / a[0], h * gy / a[1], h * gz / a[2]
-    de = np.empty((len(m), 2))
-    de[:, 0] = h * (s1 * la + s1z * lz - Lh) * q1 / 2.0
-    de[:, 1] = h * s1 * (tx * lx + ty * ly - la) * q2 / 2.0
-    return h, X, da, de
-
+# --- the superquadric's support (support_with_grad: stages/geometry/outline.py) ------------------------
 
 class Projector:
     """The superquadric's image support for any (view, direction) pairs.

@@ -50,6 +50,16 @@ OUTLINE_POINTS = 1024     # touching points of a picture's outline (chords sag <
 def support_point_local(m, a, e):
     """(h (N,), X (N, 3)): the support h(m) = max <m, q> of the local superquadric (sizes ``a``,
     exponents ``e`` < 2) for normals ``m`` (N, 3), and the point X where it is reached."""
+    h, X, _, _ = support_with_grad(m, a, e)
+    return h, X
+
+
+def support_with_grad(m, a, e):
+    """Support h(m) of the local superquadric and its derivatives (the refinement's Jacobian).
+
+    m (N, 3) local normals. Returns h (N,), dh/dm = the support point X* (N, 3),
+    dh/da (N, 3), dh/de (N, 2).
+    """
     e1, e2 = e
     q1, q2 = 2.0 / (2.0 - e1), 2.0 / (2.0 - e2)
     am = np.maximum(np.abs(m), _TINY)
@@ -60,11 +70,17 @@ def support_point_local(m, a, e):
     tx, ty = np.exp(q2 * (lx - la)), np.exp(q2 * (ly - la))
     s1, s1z = np.exp(q1 * (la - Lh)), np.exp(q1 * (lz - Lh))
     h = np.exp(Lh)
+    gx, gy, gz = s1 * tx, s1 * ty, s1z  # d Lh / d log|m_k|
     X = np.empty_like(m)
-    X[:, 0] = h * s1 * tx / am[:, 0] * sm[:, 0]
-    X[:, 1] = h * s1 * ty / am[:, 1] * sm[:, 1]
-    X[:, 2] = h * s1z / am[:, 2] * sm[:, 2]
-    return h, X
+    X[:, 0] = h * gx / am[:, 0] * sm[:, 0]
+    X[:, 1] = h * gy / am[:, 1] * sm[:, 1]
+    X[:, 2] = h * gz / am[:, 2] * sm[:, 2]
+    da = np.empty_like(m)
+    da[:, 0], da[:, 1], da[:, 2] = h * gx / a[0], h * gy / a[1], h * gz / a[2]
+    de = np.empty((len(m), 2))
+    de[:, 0] = h * (s1 * la + s1z * lz - Lh) * q1 / 2.0
+    de[:, 1] = h * s1 * (tx * lx + ty * ly - la) * q2 / 2.0
+    return h, X, da, de
 
 
 def outline_directions(k):
