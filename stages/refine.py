@@ -74,7 +74,7 @@ from stages.errors import ShapesilError
 from stages.fit import local_rotation
 from stages.geometry import superquadric as sq
 from stages.geometry.masks import mask_iou
-from stages.geometry.outline import outline_points, support_with_grad
+from stages.geometry.outline import outline_points, support_with_grad, touching_points
 from stages.geometry.poses import invert
 from stages.geometry.rasterize import fill_polygons
 from stages.geometry.rotations import matrix_from_rotvec
@@ -421,37 +421,9 @@ class Projector:
         A = u[:, 0:1] * Rcw[:, 0] + u[:, 1:2] * Rcw[:, 1]  # Rcw^T (u, 0)
         B = Rcw[:, 2]                                     # Rcw^T z
         d = t - self.O[vi]                                # centre relative to each camera
-        h_centre = np.einsum("ij,ij->i", A, d) / np.maximum(np.einsum("ij,ij->i", B, d), _TINY)
-        # from the centre's projection Newton climbs monotonically to the root; since
-        # g is convex, one step from any warm start lands on that side too
-        h = h_centre.copy() if h_start is None else np.where(np.isfinite(h_start), h_start, h_centre)
-        with np.errstate(all="ignore"):
-            for _ in range(iterations):
-                n = A - h[:, None] * B
-                hl, X, _, _ = support_with_grad(n @ R, a, e)
-                g = np.einsum("ij,ij->i", n, d) + hl
-                gp = -np.einsum("ij,ij->i", B, d + X @ R.T)  # = -depth of the touching point (< 0)
-                step = g / np.minimum(gp, -_TINY)
-                bad = ~np.isfinite(step)
-                if bad.any():  # a wild warm start: begin those again from the centre
-                    h = np.where(bad, h_centre, h - np.where(bad, 0.0, step))
-                    continue
-                h = h - step
-                if np.abs(step).max(initial=0.0) < 1e-12:
-                    break
-        n = A - h[:, None] * B
-        hl, X, da, de = support_with_grad(n @ R, a, e)
-        W = d + X @ R.T                                   # touching point relative to the camera (world axes)
-        lost = ~(np.einsum("ij,ij->i", B, W) > _TINY)
-        if lost.any():
-            # the touching point is not in front of the camera (a wild start reaches behind it): there the
-            # outline has no support, and Newton's step (over a slope clamped to -_TINY) had thrown h to
-            # ~1e300 and the Jacobian to ~1e278, which overflowed to NaN inside least_squares. NaN instead:
-            # the residuals clip it to their limit with a zero Jacobian row (_finite, nan_to_num)
-            h = np.where(lost, np.nan, h)
-            n = A - h[:, None] * B
-            hl, X, da, de = support_with_grad(n @ R, a, e)
-            W = d + X @ R.T
+        # NaN where the touching point is not in front of the camera: the residuals clip it to their
+        # limit with a zero Jacobian row (_finite, nan_to_num); ~1e300 had overflowed inside least_squares
+        h, n, X, da, de, W = touching_points(A, B, d, R, a, e, h_start, iterations)
         Xc = np.einsum("nij,nj->ni", Rcw, W)
         touch = Xc[:, :2] / np.maximum(Xc[:, 2:3], _TINY)
         if dR is None:

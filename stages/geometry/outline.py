@@ -10,9 +10,9 @@ and pushed through the lens distortion (``stages.geometry.camera_model``), so
 distorted views are drawn right. A non-convex one (an exponent >= 2) is the outline
 of the union of its projected mesh triangles, traced through boundary pixel centres.
 
-The refinement (``stages.refine``) solves with its own copy of the Newton step, which
-also carries the Jacobians and the cameras' corrections; ``refine.outline_polygon``
-draws through ``outline_points``.
+The refinement (``stages.refine``) solves through the same Newton step
+(``touching_points``) and adds the Jacobians and the cameras' corrections;
+``refine.outline_polygon`` draws through ``outline_points``.
 """
 
 from __future__ import annotations
@@ -89,6 +89,50 @@ def outline_directions(k):
     return np.column_stack([np.cos(t), np.sin(t)])
 
 
+def touching_points(A, B, d, R, a, e, h_start=None, iterations=40):
+    """The planes through the camera centre that support a superquadric, by Newton's method on h.
+
+    A plane {p : n . p = 0} with n = A - h B (world axes, the camera at the origin) supports the
+    solid (sizes ``a``, exponents ``e`` < 2, rotation ``R``, centre ``d`` relative to the camera)
+    where g(h) = n . d + support(R^T n) = 0. ``A`` (N, 3) is Rcw^T (u, 0) for an image direction
+    u, ``B`` (N, 3) is Rcw^T z. g is convex in h, so Newton from the centre's projection climbs
+    monotonically to the root, and one step from any warm start ``h_start`` (N,) lands on that
+    side too; a start whose step is not finite begins again from the centre.
+
+    Returns h (N,), n (N, 3), and the support's value, point X (N, 3, local frame) and
+    derivatives da (N, 3), de (N, 2) at n (``support_with_grad``), W = d + R X (N, 3): the
+    touching point relative to the camera. Where the touching point is not in front of the
+    camera (a solid reaching behind it, or a wild start) the outline has no support there: h
+    is NaN (Newton's step over a slope clamped to -_TINY had thrown it to ~1e300).
+    """
+    h_centre = np.einsum("ij,ij->i", A, d) / np.maximum(np.einsum("ij,ij->i", B, d), _TINY)
+    h = h_centre.copy() if h_start is None else np.where(np.isfinite(h_start), h_start, h_centre)
+    with np.errstate(all="ignore"):
+        for _ in range(iterations):
+            n = A - h[:, None] * B
+            hl, X, _, _ = support_with_grad(n @ R, a, e)
+            g = np.einsum("ij,ij->i", n, d) + hl
+            gp = -np.einsum("ij,ij->i", B, d + X @ R.T)  # = -depth of the touching point (< 0)
+            step = g / np.minimum(gp, -_TINY)
+            bad = ~np.isfinite(step)
+            if bad.any():
+                h = np.where(bad, h_centre, h - np.where(bad, 0.0, step))
+                continue
+            h = h - step
+            if np.abs(step).max(initial=0.0) < 1e-12:
+                break
+    n = A - h[:, None] * B
+    hl, X, da, de = support_with_grad(n @ R, a, e)
+    W = d + X @ R.T
+    lost = ~(np.einsum("ij,ij->i", B, W) > _TINY)
+    if lost.any():
+        h = np.where(lost, np.nan, h)
+        n = A - h[:, None] * B
+        hl, X, da, de = support_with_grad(n @ R, a, e)
+        W = d + X @ R.T
+    return h, n, X, da, de, W
+
+
 def outline_points(x, camera_from_world, k, iterations=40):
     """(k, 2) normalized (undistorted) image points where the planes through the camera centre
     that support superquadric ``x`` (11,) in ``outline_directions(k)`` touch it: points exactly on
@@ -103,30 +147,7 @@ def outline_points(x, camera_from_world, k, iterations=40):
     A = u[:, 0:1] * Rcw[0] + u[:, 1:2] * Rcw[1]     # Rcw^T (u, 0)
     B = np.broadcast_to(Rcw[2], A.shape)            # Rcw^T z
     d = np.broadcast_to(x[8:11] - origin, A.shape)  # the centre relative to the camera
-    h_centre = np.einsum("ij,ij->i", A, d) / np.maximum(np.einsum("ij,ij->i", B, d), _TINY)
-    h = h_centre.copy()
-    with np.errstate(all="ignore"):
-        for _ in range(iterations):  # g(h) = n.d + support(n) is convex in h: Newton from the centre is monotone
-            n = A - h[:, None] * B
-            hl, X = support_point_local(n @ R, a, e)
-            g = np.einsum("ij,ij->i", n, d) + hl
-            gp = -np.einsum("ij,ij->i", B, d + X @ R.T)  # = -depth of the touching point (< 0)
-            step = g / np.minimum(gp, -_TINY)
-            bad = ~np.isfinite(step)
-            if bad.any():
-                h = np.where(bad, h_centre, h - np.where(bad, 0.0, step))
-                continue
-            h = h - step
-            if np.abs(step).max(initial=0.0) < 1e-12:
-                break
-    n = A - h[:, None] * B
-    _, X = support_point_local(n @ R, a, e)
-    W = d + X @ R.T
-    lost = ~(np.einsum("ij,ij->i", B, W) > _TINY)
-    if lost.any():
-        h = np.where(lost, np.nan, h)
-        _, X = support_point_local((A - h[:, None] * B) @ R, a, e)
-        W = d + X @ R.T
+    W = touching_points(A, B, d, R, a, e, iterations=iterations)[5]
     Xc = W @ Rcw.T
     return Xc[:, :2] / np.maximum(Xc[:, 2:3], _TINY)
 
