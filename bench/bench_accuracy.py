@@ -46,7 +46,7 @@ def main():
     print(f"{'scene':<34}{'IoU':>7}{'v_f':>7}{'centre%':>9}{'conf':>6}   {'thesis IoU':>10}{'v_f':>7}{'centre%':>9}{'time s':>8}")
     for name, doc in accuracy_suite():
         sc, r, thesis, dt = run_scene(doc)
-        ev = evaluate_params(r.params, sc.solid)
+        ev = evaluate_params(r.parts, sc.solid)
         ev0 = evaluate_params(thesis.thesis_params, sc.solid)
         rows.append((ev["iou"], ev["centre_error_relative"], ev0["iou"], ev0["centre_error_relative"], r.quality["confidence"]))
         print(f"{name:<34}{ev['iou']:7.3f}{ev['volume_fraction']:7.3f}{100 * ev['centre_error_relative']:9.2f}{r.quality['confidence']:6.2f}"

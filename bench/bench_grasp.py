@@ -165,10 +165,11 @@ def planner(x, g, quality):
 
 def run_scene(name, doc, condition, g, seed, sc, rec):
     t0 = time.perf_counter()
-    ev = evaluate_params(rec.params, sc.solid, 200_000)
+    ev = evaluate_params(rec.parts, sc.solid, 200_000)
     obj = true_object(sc.solid, TABLE)
-    plan, ms = planner(rec.params, g, rec.quality)
+    plan, ms = planner(rec.parts, g, rec.quality)
     rng = np.random.default_rng(seed)
+    # the baselines plan on one superquadric: the result's largest part
     methods = {"shapesil": plan.grasps, "cardinal": cardinal_points(rec.params, g),
                "antipodal": random_antipodal(rec.params, g, np.random.default_rng(seed + 1))}
     row = {"name": name, "condition": condition, "holdable": doc["grasp_scene"]["holdable"],

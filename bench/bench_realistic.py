@@ -82,7 +82,7 @@ def accuracy_seed(seed, exact_poses=True, views=3, pose_error="prior"):
     t0 = time.perf_counter()
     r = reconstruct_viewset(cap.views, ReconstructOptions(), masks=masks)
     t_rec = time.perf_counter() - t0
-    row = rs.accuracy_row(r.params, cap.scene.solid)
+    row = rs.accuracy_row(r.parts, cap.scene.solid)
     turns = [math.degrees(math.acos(np.clip((np.trace(a.world_from_camera[:3, :3].T @ b.world_from_camera[:3, :3]) - 1) / 2,
                                             -1, 1))) for a, b in zip(cap.true_views.views, cap.views.views)]
     row.update({"seed": seed, "camera_turns_deg": turns, "kind": cap.doc["suite"]["kind"], "colour": cap.doc["suite"]["colour"],
@@ -91,10 +91,10 @@ def accuracy_seed(seed, exact_poses=True, views=3, pose_error="prior"):
                 "start": r.refine_info.start + (" [dogbox]" if r.refine_info.solver == "dogbox" else "")})
     if exact_poses:
         r0 = reconstruct_viewset(cap.true_views, ReconstructOptions(), masks=masks)
-        row["iou_exact_poses"] = rs.accuracy_row(r0.params, cap.scene.solid)["iou"]
+        row["iou_exact_poses"] = rs.accuracy_row(r0.parts, cap.scene.solid)["iou"]
         # the renderer's own silhouettes with the same (wrong) poses: what the pose error alone leaves
         r1 = reconstruct_viewset(cap.views, ReconstructOptions(), masks=cap.exact_masks)
-        row["iou_exact_masks"] = rs.accuracy_row(r1.params, cap.scene.solid)["iou"]
+        row["iou_exact_masks"] = rs.accuracy_row(r1.parts, cap.scene.solid)["iou"]
     return row
 
 
@@ -146,9 +146,9 @@ def _print_accuracy(r):
 def confidence_seed(group, seed):
     cap, masks = rs.confidence_case(group, seed)
     r = reconstruct_viewset(cap.views, ReconstructOptions(), masks=masks)
-    row = rs.accuracy_row(r.params, cap.scene.solid, 500_000)
+    row = rs.accuracy_row(r.parts, cap.scene.solid, 500_000)
     row.update({"group": group, "seed": seed, "kind": cap.doc["suite"]["kind"], "confidence": r.quality["confidence"],
-                "features": r.quality["features"], "warnings": r.warnings})
+                "features": r.quality["features"], "warnings": r.warnings, "found_parts": int(len(r.parts))})
     return row
 
 
@@ -156,7 +156,7 @@ def run_confidence(seeds, args):
     from scipy.stats import spearmanr
 
     print(f"confidence suite, {args.seeds} seeds ({len(seeds)} per group), default options")
-    print(f"{'group':<22}{'seed':>5} {'kind':<13}{'IoU':>7}{'conf':>7}")
+    print(f"{'group':<22}{'seed':>5} {'kind':<13}{'IoU':>7}{'conf':>7}{'parts':>6}")
     groups = tuple(args.groups.split(",")) if args.groups else rs.CONFIDENCE_GROUPS + rs.CONFIDENCE_APART
     unknown = set(groups) - set(rs.CONFIDENCE_GROUPS + rs.CONFIDENCE_APART)
     if unknown:
@@ -210,8 +210,18 @@ def run_confidence(seeds, args):
         return
     print(f"confidence >= 0.7 on every scene with IoU >= 0.95: min {conf[good].min():.2f} over {good.sum()} scenes "
           f"-> {'met' if conf[good].min() >= 0.7 else 'NOT met'}")
-    print(f"confidence <= 0.3 on the L-shapes and two parts: max {conf[not_one].max():.2f} over {not_one.sum()} "
-          f"-> {'met' if conf[not_one].max() <= 0.3 else 'NOT met'}")
+    # the L-shapes and two parts, judged as what came back (the union of its parts): answered with one
+    # superquadric they are wrong and must say so; answered with several, the several-part confidence speaks
+    one = not_one & np.array([r.get("found_parts", 1) == 1 for r in main], bool)
+    if one.any():
+        print(f"confidence <= 0.3 on the L-shapes and two parts answered with one superquadric: max "
+              f"{conf[one].max():.2f} over {one.sum()} -> {'met' if conf[one].max() <= 0.3 else 'NOT met'}")
+    print(f"the L-shapes and two parts: {int((not_one & ~one).sum())} of {int(not_one.sum())} answered with several "
+          f"parts, union IoU {', '.join(f'{v:.3f}' for v in iou[not_one])}")
+    wrong = iou < 0.85
+    print(f"no confident wrong answer (confidence < 0.5 wherever IoU < 0.85): max "
+          f"{conf[wrong].max(initial=0.0):.2f} over {int(wrong.sum())} -> "
+          f"{'met' if conf[wrong].max(initial=0.0) < 0.5 else 'NOT met'}")
     print(f"Spearman rank correlation with the IoU: {rho:.3f} -> {'met' if rho >= 0.6 else 'NOT met'} (>= 0.6)")
     calib = [(lo, hi) for lo, hi in ((0, 0.3), (0.3, 0.7), (0.7, 0.95), (0.95, 1.01))]
     for lo, hi in calib:
@@ -236,7 +246,8 @@ def print_fit(rows, what):
 
 
 def _print_confidence(r):
-    print(f"{r['group']:<22}{r['seed']:5d} {r['kind']:<13}{r['iou']:7.3f}{r['confidence']:7.2f}")
+    print(f"{r['group']:<22}{r['seed']:5d} {r['kind']:<13}{r['iou']:7.3f}{r['confidence']:7.2f}"
+          f"{r.get('found_parts', 1):6d}")
 
 
 # --- the two-view table-top box ------------------------------------------------------------------
@@ -250,7 +261,7 @@ def tabletop_seed(seed):
     dt = time.perf_counter() - t0
     from stages.evaluate import evaluate_params
 
-    ev = evaluate_params(r.params, cap.scene.solid, 500_000)
+    ev = evaluate_params(r.parts, cap.scene.solid, 500_000)
     err = np.abs(np.array(ev["parameters"]["size_error_relative"]))
     return {"seed": seed, "iou": ev["iou"], "size_error": err.tolist(), "confidence": r.quality["confidence"],
             "time": dt, "warned": any("weakly constrained" in w or "two views" in w for w in r.warnings)}

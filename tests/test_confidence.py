@@ -120,7 +120,7 @@ def suite():
         for seed in (600, 601):           # held out (stages.sim.realistic_suite.CONFIDENCE_HELD_OUT_SEEDS)
             cap, masks = confidence_case(group, seed)
             r = reconstruct_viewset(cap.views, ReconstructOptions(), masks=masks)
-            rows.append((group, cap.doc["suite"]["kind"], accuracy_row(r.params, cap.scene.solid, 500_000)["iou"],
+            rows.append((group, cap.doc["suite"]["kind"], accuracy_row(r.parts, cap.scene.solid, 500_000)["iou"],
                          r.quality["confidence"]))
     return rows
 
@@ -185,7 +185,7 @@ def test_thin_objects_get_the_odds_not_a_verdict():
     for seed in range(2000, 2012):
         cap, masks = confidence_case("thin", seed)
         r = reconstruct_viewset(cap.views, ReconstructOptions(), masks=masks)
-        rows.append((accuracy_row(r.params, cap.scene.solid, 500_000)["iou"], r.quality["confidence"]))
+        rows.append((accuracy_row(r.parts, cap.scene.solid, 500_000)["iou"], r.quality["confidence"]))
         print(f"\nthin {seed} {cap.doc['suite']['kind']:<9} IoU {rows[-1][0]:.3f} confidence {rows[-1][1]:.2f}")
     iou, conf = np.array(rows).T
     share = np.mean(iou >= 0.9)

@@ -476,7 +476,7 @@ def judged_scenes():
         sc, recs = reconstruct_scene(doc, ("realistic", "ideal"))
         obj = true_object(sc.solid, SCENE_TABLE)
         for condition, rec in recs.items():
-            plan = G.plan_grasps(rec.params, PANDA, SCENE_TABLE, rec.quality, G.GraspOptions(top=5))
+            plan = G.plan_grasps(rec.parts, PANDA, SCENE_TABLE, rec.quality, G.GraspOptions(top=5))
             rng = np.random.default_rng(7)
             judged = [judge_record(obj, PANDA, g, rng) for g in plan.grasps]
             rows.append({"name": name, "condition": condition, "holdable": doc["grasp_scene"]["holdable"],

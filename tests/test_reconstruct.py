@@ -54,7 +54,7 @@ def test_thesis_method_alone_reproduces_table1(table1, name):
 @pytest.mark.parametrize("name", list(THESIS_TABLE1))
 def test_refined_reconstruction_beats_the_thesis(table1, name):
     sc, r, thesis = table1[name]
-    ev = evaluate_params(r.params, sc.solid, CELLS)
+    ev = evaluate_params(r.parts, sc.solid, CELLS)
     th = evaluate_params(thesis.thesis_params, sc.solid, CELLS)
     print(f"\n{name}: refined v_f = {ev['volume_fraction']:.3f}, IoU = {ev['iou']:.3f} (thesis method IoU {th['iou']:.3f})")
     assert 0.985 <= ev["volume_fraction"] <= 1.015
@@ -73,7 +73,7 @@ def test_robot_like_scenes(kind, seed, views):
     sc, vs, masks = capture(doc)
     assert sc.units == "mm" and sc.camera.has_distortion
     r = reconstruct_viewset(vs, ReconstructOptions(), masks=masks)
-    ev = evaluate_params(r.params, sc.solid, CELLS)
+    ev = evaluate_params(r.parts, sc.solid, CELLS)
     print(f"\n{kind} seed {seed} {views} views: IoU {ev['iou']:.3f}, centre error {ev['centre_error']:.2f} mm "
           f"({100 * ev['centre_error_relative']:.2f}%)")
     assert ev["iou"] >= 0.985                       # measured 0.989-0.999
@@ -136,7 +136,7 @@ def test_two_close_views_of_a_box_on_a_table_with_the_support_plane(seed):
     cap = realistic_capture(seed, doc=doc)
     masks, _ = segment_images(cap.images, "auto")
     r = reconstruct_viewset(cap.views, ReconstructOptions(support_plane=tuple(doc["support_plane"])), masks=masks)
-    ev = evaluate_params(r.params, cap.scene.solid, 500_000)
+    ev = evaluate_params(r.parts, cap.scene.solid, 500_000)
     err = np.abs(ev["parameters"]["size_error_relative"])
     print(f"\ntable-top seed {seed}: half-extent errors {np.round(100 * err, 1)} %, IoU {ev['iou']:.3f}")
     assert err.max() <= 0.03

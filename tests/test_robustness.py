@@ -16,7 +16,7 @@ CELLS = 600_000
 
 def iou_of(sc, vs, masks):
     r = reconstruct_viewset(vs, ReconstructOptions(), masks=masks)
-    return evaluate_params(r.params, sc.solid, CELLS), r
+    return evaluate_params(r.parts, sc.solid, CELLS), r
 
 
 SUBSET = [name for name, _ in accuracy_suite()][::3]  # every third scene: 11 of 32
@@ -78,7 +78,7 @@ def test_look_at_poses_off_by_half_a_degree_and_one_percent_keep_the_shape(kind,
     opt = ReconstructOptions()
     opt.refine = dataclasses.replace(opt.refine, pose_sigma=(0.5, 0.01))
     r = reconstruct_viewset(moved, opt, masks=masks)
-    off = evaluate_params(r.params, sc.solid, CELLS)
+    off = evaluate_params(r.parts, sc.solid, CELLS)
     shape = evaluate_params(np.concatenate([r.params[:8], sc.solid.centre]), sc.solid, CELLS)
     distance = np.linalg.norm(vs.views[0].world_from_camera[:3, 3] - sc.solid.centre)
     print(f"\n{kind}: exact poses IoU {clean['iou']:.3f}, perturbed {off['iou']:.3f}, shape {shape['iou']:.3f}, "
@@ -153,7 +153,7 @@ def realistic_results():
         cap = realistic_capture(seed)
         masks, _ = segment_images(cap.images, "auto", cameras=cameras_of(cap.views))
         r = reconstruct_viewset(cap.views, ReconstructOptions(), masks=masks)
-        out[seed] = (accuracy_row(r.params, cap.scene.solid), r)
+        out[seed] = (accuracy_row(r.parts, cap.scene.solid), r)
     return out
 
 

@@ -182,12 +182,19 @@ def realistic_capture(seed, kind=None, views=3, obj=None, angle_deg=POSE_ERROR_D
 
 def accuracy_row(params, solid, cells=1_000_000):
     """IoU, shape IoU (the centres aligned), centre error relative to the truth's
-    largest half-extent, and the volume fraction of ``params`` against ``solid``."""
-    from stages.evaluate import evaluate_params
+    largest half-extent, and the volume fraction of ``params`` (11,), or of the union of
+    several parts (K, 11), against ``solid``. Pass a result's every part (``parts``): its
+    largest alone is not the answer. Shape IoU moves the union rigidly so that its
+    centroid (``evaluate.union_centroid``; one part: its centre) is the truth's."""
+    from stages.evaluate import evaluate_params, union_centroid
+    from stages.formats.superquadric_file import as_parts
 
     ev = evaluate_params(params, solid, cells)
-    x = np.asarray(params, float).copy()
-    x[8:11] = solid.centre
+    x = np.array(as_parts(params), float)
+    if len(x) == 1:
+        x[0, 8:11] = solid.centre
+    else:
+        x[:, 8:11] += solid.centre - union_centroid(x)
     shape = evaluate_params(x, solid, cells)
     return {"iou": float(ev["iou"]), "shape_iou": float(shape["iou"]),
             "centre_error_relative": float(ev["centre_error_relative"]), "volume_fraction": float(ev["volume_fraction"])}
