@@ -121,27 +121,29 @@ def suite():
             cap, masks = confidence_case(group, seed)
             r = reconstruct_viewset(cap.views, ReconstructOptions(), masks=masks)
             rows.append((group, cap.doc["suite"]["kind"], accuracy_row(r.parts, cap.scene.solid, 500_000)["iou"],
-                         r.quality["confidence"]))
+                         r.quality["confidence"], len(r.parts)))
     return rows
 
 
 @pytest.mark.slow
 def test_the_confidence_predicts_on_held_out_scenes(suite):
-    """What the confidence must do (issues 11 and 19): >= 0.7 wherever the IoU is >= 0.95, at most the
-    several-part cap on an L-shape and two parts, under 0.5 below IoU 0.85, ranked with the IoU (Spearman >= 0.6). bench_realistic.py --suite confidence runs
-    the whole held-out set."""
+    """What the confidence must do (issues 11 and 19), each result judged as the union of its parts:
+    >= 0.7 wherever a one-part result's IoU is >= 0.95, at most the several-part cap on a result of
+    several parts, under 0.5 below IoU 0.85, ranked with the IoU (Spearman >= 0.6).
+    bench_realistic.py --suite confidence runs the whole held-out set."""
     from scipy.stats import spearmanr
 
-    for g, kind, iou, conf in suite:
-        print(f"\n{g:<22} {kind:<13} IoU {iou:.3f} confidence {conf:.2f}")
+    for g, kind, iou, conf, parts in suite:
+        print(f"\n{g:<22} {kind:<13} IoU {iou:.3f} confidence {conf:.2f} parts {parts}")
     iou = np.array([row[2] for row in suite])
     conf = np.array([row[3] for row in suite])
-    assert conf[iou >= 0.95].min() >= 0.7
+    several = np.array([row[4] > 1 for row in suite])
+    assert conf[(iou >= 0.95) & ~several].min() >= 0.7
+    # an L-shape and two parts come back as several parts (issue 19), whose confidence is capped until the
+    # model is calibrated on unions: never "more likely than not", and never 0.5 or more below IoU 0.85
     not_one = np.array([row[1] in ("L-shape", "two parts") for row in suite])
-    # an L-shape and two parts are now reconstructed as several parts (issue 19), whose confidence is capped
-    # until the model is calibrated on unions: never "more likely than not" (measured 0.41 and 0.24), and
-    # never 0.5 or more where the IoU is under 0.85
-    assert not_one.any() and conf[not_one].max() <= MULTI_PART_CAP
+    assert several[not_one].all() and not several[~not_one].any()
+    assert conf[several].max() <= MULTI_PART_CAP
     assert conf[iou < 0.85].max(initial=0.0) < 0.5
     assert spearmanr(conf, iou).correlation >= 0.6
 
