@@ -219,9 +219,11 @@ def run_confidence(seeds, args):
     print(f"the L-shapes and two parts: {int((not_one & ~one).sum())} of {int(not_one.sum())} answered with several "
           f"parts, union IoU {', '.join(f'{v:.3f}' for v in iou[not_one])}")
     wrong = iou < 0.85
-    print(f"no confident wrong answer (confidence < 0.5 wherever IoU < 0.85): max "
-          f"{conf[wrong].max(initial=0.0):.2f} over {int(wrong.sum())} -> "
-          f"{'met' if conf[wrong].max(initial=0.0) < 0.5 else 'NOT met'}")
+    several = np.array([r.get("found_parts", 1) > 1 for r in main], bool)
+    for what, sel in (("", wrong), (" of several parts", wrong & several)):
+        print(f"no confident wrong answer{what} (confidence < 0.5 wherever IoU < 0.85): max "
+              f"{conf[sel].max(initial=0.0):.2f} over {int(sel.sum())} -> "
+              f"{'met' if conf[sel].max(initial=0.0) < 0.5 else 'NOT met'}")
     print(f"Spearman rank correlation with the IoU: {rho:.3f} -> {'met' if rho >= 0.6 else 'NOT met'} (>= 0.6)")
     calib = [(lo, hi) for lo, hi in ((0, 0.3), (0.3, 0.7), (0.7, 0.95), (0.95, 1.01))]
     for lo, hi in calib:
