@@ -98,3 +98,13 @@ def test_a_superquadric_reaching_behind_the_camera_is_refused():
         x[3:5] = e
         with pytest.raises(ShapesilError, match="not entirely in front of the camera"):
             superquadric_outline(x, CAMERA, VIEW)
+
+
+def test_touching_points_behind_the_camera_are_nan_without_a_warning():
+    """A part reaching behind a camera (a several-part refinement's wild probe, a confidence check of
+    such a union) has no outline there: those touching points are NaN, on purpose, and quietly (the
+    suite turns warnings into errors; the bench had printed numpy's)."""
+    x = np.r_[0.5, 0.5, 0.5, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]   # the camera inside the solid's reach
+    pts = outline_points(x, invert(VIEW), 64)
+    assert pts.shape == (64, 2) and np.isnan(pts).any()
+    assert np.isfinite(pts[~np.isnan(pts).any(axis=1)]).all()

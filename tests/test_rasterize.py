@@ -28,3 +28,16 @@ def test_triangle_fan_equals_its_polygon():
     c = np.array([320.5, 240.25])
     tri = np.stack([np.repeat(c[None], len(poly), 0), poly, np.roll(poly, -1, 0)], axis=1)
     assert np.array_equal(fill_triangles(tri, 640, 480), fill_polygons([poly], 640, 480))
+
+
+def test_non_finite_vertices_are_left_out_and_the_polygon_closed_over_the_rest():
+    """An outline point of a solid reaching behind the camera is NaN: without its vertex the
+    polygon is drawn as the rest closes it, with no warning (the suite turns warnings into errors)."""
+    poly = circle(320.5, 240.25, 150.0, 300)
+    holed = poly.copy()
+    holed[[10, 11, 200]] = np.nan
+    holed[150] = np.inf
+    keep = np.ones(len(poly), bool)
+    keep[[10, 11, 150, 200]] = False
+    assert np.array_equal(fill_polygons([holed], 640, 480), fill_polygons([poly[keep]], 640, 480))
+    assert not fill_polygons([np.full((5, 2), np.nan)], 640, 480).any()

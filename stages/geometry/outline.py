@@ -121,15 +121,15 @@ def touching_points(A, B, d, R, a, e, h_start=None, iterations=40):
             h = h - step
             if np.abs(step).max(initial=0.0) < 1e-12:
                 break
-    n = A - h[:, None] * B
-    hl, X, da, de = support_with_grad(n @ R, a, e)
-    W = d + X @ R.T
-    lost = ~(np.einsum("ij,ij->i", B, W) > _TINY)
-    if lost.any():
-        h = np.where(lost, np.nan, h)
         n = A - h[:, None] * B
         hl, X, da, de = support_with_grad(n @ R, a, e)
         W = d + X @ R.T
+        lost = ~(np.einsum("ij,ij->i", B, W) > _TINY)
+        if lost.any():  # NaN on purpose from here: no warning for it
+            h = np.where(lost, np.nan, h)
+            n = A - h[:, None] * B
+            hl, X, da, de = support_with_grad(n @ R, a, e)
+            W = d + X @ R.T
     return h, n, X, da, de, W
 
 

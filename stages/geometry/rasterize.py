@@ -45,11 +45,14 @@ def _signed_area(poly):
 def fill_polygons(polygons, width, height):
     """(H, W) bool mask of the union of simple polygons, each (M, 2) in pixels (x, y).
 
-    Polygons may overlap and have either orientation; each is counted once.
+    Polygons may overlap and have either orientation; each is counted once. Vertices that
+    are not finite (an outline point of a solid reaching behind the camera is NaN) are left
+    out, and the polygon is closed over the rest.
     """
     xs0, ys0, xs1, ys1, signs = [], [], [], [], []
     for poly in polygons:
         poly = np.asarray(poly, dtype=float).reshape(-1, 2)
+        poly = poly[np.isfinite(poly).all(axis=1)]
         if len(poly) < 3:
             continue
         s = 1.0 if _signed_area(poly) >= 0 else -1.0
