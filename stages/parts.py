@@ -289,10 +289,14 @@ class HullPartitions:
 
     def __init__(self, hull, max_parts, split_convexity):
         self._gen = iter_hull_pieces(hull, max_parts, split_convexity)
-        self._made, self._top = {}, 0
+        self._made, self._top, self._offered = {}, 0, set()
 
-    def get(self, k):
-        """The partition into k pieces, or None when the cuts pass k or stop before it."""
+    def get(self, k, jumps=False):
+        """The partition into k pieces, or None when the cuts pass k or stop before it.
+
+        ``jumps``: where one cut passes k (a plane under a stool's seat frees all four legs at
+        once: 1 piece, then 6), the partition it made instead, once; otherwise no number of
+        parts the search reaches would ever be offered that cut."""
         while self._top < k:
             try:
                 n, pieces = next(self._gen)
@@ -300,7 +304,13 @@ class HullPartitions:
                 break
             self._made.setdefault(n, pieces)
             self._top = max(self._top, n)
-        return self._made.get(k)
+        if k in self._made or not jumps:
+            return self._made.get(k)
+        past = min((n for n in self._made if n > k and n not in self._offered), default=None)
+        if past is None:
+            return None
+        self._offered.add(past)
+        return self._made[past]
 
 
 def hull_pieces(hull, max_parts, split_convexity):
@@ -622,7 +632,7 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
     for k in range(2, max_k + 1):
         if misses >= 2:  # two numbers of parts in a row that did not help: more will not either
             break
-        starts = [("cut", partitions.get(k)), ("grow", grow_start(last, hull))]
+        starts = [("cut", partitions.get(k, jumps=not forced)), ("grow", grow_start(last, hull))]
         cands = []
         for how, start in starts:
             if start is None:

@@ -12,7 +12,8 @@ from shapesil_cli.main import cli
 from stages.errors import ShapesilError
 from stages.formats.viewset import View, ViewSet
 from stages.geometry import superquadric as sq
-from stages.parts import (PartsOptions, VoxelHull, hull_concavity, hull_pieces, moment_superquadric, parse_parts)
+from stages.parts import (HullPartitions, PartsOptions, VoxelHull, hull_concavity, hull_pieces, moment_superquadric,
+                          parse_parts)
 from stages.reconstruct import ReconstructOptions, reconstruct_viewset
 from stages.sim.scene_suite import centred_orthogonal
 from stages.sim.simulate import render_silhouette, scene_from_dict, simulate_capture
@@ -90,6 +91,27 @@ def test_the_gate_tells_a_convex_hull_from_an_L():
     box_b = u * [0.04, 0.04, 0.15] + [0.11, 0, 0]
     L_pts = np.concatenate([box_a, box_b])
     assert hull_concavity(L_pts) > 0.2
+
+
+def test_a_cut_that_frees_a_stools_four_legs_at_once_is_still_offered():
+    """One plane under a stool's seat makes five pieces from one: no partition into 2, 3 or 4
+    exists. The views search asks for 2 parts first; it is offered the 5 (once), where before it was
+    offered nothing and gave up after 2 and 3 parts grown one at a time (the stool of the multi-part
+    suite, seed 7: one superquadric, IoU 0.16; with the cut 5 parts, 0.58)."""
+    occ = np.zeros((40, 40, 30), bool)
+    occ[:, :, 26:] = True                                   # the seat
+    for x0 in (2, 32):
+        for y0 in (2, 32):
+            occ[x0:x0 + 6, y0:y0 + 6, :26] = True           # four legs under it
+    hull = VoxelHull(occ, np.zeros(3), 1.0)
+    sizes = {len(p) for p in hull_pieces(hull, 6, 0.95) if p is not None}
+    assert sizes == {1, 5}                                  # the cuts jump from one piece to five
+    parts = HullPartitions(hull, 6, 0.95)
+    assert parts.get(2) is None                             # a count the cuts passed: nothing, as before
+    jumped = HullPartitions(hull, 6, 0.95)
+    five = jumped.get(2, jumps=True)
+    assert len(five) == 5 and sorted(len(p) for p in five)[:4] == [6 * 6 * 26] * 4
+    assert jumped.get(3, jumps=True) is None and len(jumped.get(5)) == 5   # offered once; 5 itself stays
 
 
 def test_an_L_of_voxels_is_cut_into_its_two_boxes():
