@@ -638,20 +638,39 @@ def object_rule(value):
     return xyz
 
 
+def _bounding_box(mask):
+    """(row slice, column slice) of a mask's set pixels, or None when it has none."""
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if not len(rows):
+        return None
+    return slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1)
+
+
 def _blobs(mask, min_fraction):
-    """[(M,) bool mask per connected part at least ``min_fraction`` of the largest], largest first."""
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    """[(M,) bool mask per connected part at least ``min_fraction`` of the largest], largest first
+    (labelled within the mask's bounding box: the object is a small part of a large image)."""
+    box = _bounding_box(mask)
+    if box is None:
+        return [mask]
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask[box].astype(np.uint8), connectivity=8)
     if n <= 2:
         return [mask]
     areas = stats[1:, cv2.CC_STAT_AREA]
     order = np.argsort(-areas)
-    return [labels == (k + 1) for k in order if areas[k] >= min_fraction * areas[order[0]]]
+    out = []
+    for k in order:
+        if areas[k] >= min_fraction * areas[order[0]]:
+            blob = np.zeros_like(mask)
+            blob[box] = labels == (k + 1)
+            out.append(blob)
+    return out
 
 
 def _ray(view, blob):
     """(origin, unit direction) of the ray through a blob's centroid, world frame."""
-    ys, xs = np.nonzero(blob)
-    xy = view.camera.pixels_to_normalized(np.array([[xs.mean(), ys.mean()]], float))
+    box = _bounding_box(blob)
+    ys, xs = np.nonzero(blob[box])
+    xy = view.camera.pixels_to_normalized(np.array([[xs.mean() + box[1].start, ys.mean() + box[0].start]], float))
     d = np.append(np.asarray(xy, float).reshape(-1)[:2], 1.0)
     T = view.world_from_camera
     w = T[:3, :3] @ d
