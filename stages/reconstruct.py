@@ -132,9 +132,11 @@ def carve_tolerance(calibration, views):
     return float(np.hypot(rot, calibration.get("intrinsics_rms_px") or 0.0))
 
 
-def refine_on_views(x_thesis, masks, views, opt, plane=None, calibration=None, progress=None, points=None):
+def refine_on_views(x_thesis, masks, views, opt, plane=None, calibration=None, progress=None, points=None,
+                    given=False):
     """Refine the thesis fit on the silhouettes (if enabled), choose the parts (when the
-    carved ``points`` are given), canonicalise, judge.
+    carved ``points`` are given), canonicalise, judge. ``given``: the silhouettes are
+    exact, not segmented (``RefineOptions.for_silhouettes``).
 
     Returns (parts (K, 11), RefineInfo or None, parts_info (a JSON-shaped dict from
     ``parts.choose_parts``) or None, quality or None, warnings, timings)."""
@@ -150,6 +152,7 @@ def refine_on_views(x_thesis, masks, views, opt, plane=None, calibration=None, p
     if plane is not None:
         x = rest_on_plane(x, plane)
     X = None
+    opt = replace(opt, refine=opt.refine.for_silhouettes(given))
     if opt.do_refine:
         t0 = time.perf_counter()
         silhouettes = [prepare_view(m, v.camera, v.world_from_camera, v.name, opt.refine) for m, v in zip(masks, views)]
@@ -299,7 +302,8 @@ def reconstruct_viewset(viewset, options=None, masks=None, progress=None, exact=
     t["fit"] = time.perf_counter() - t2
     log_fit(fit_info, x_thesis, t["fit"])
     X, refine_info, parts_info, quality, more, t_ref = refine_on_views(x_thesis, masks, viewset.views, opt, plane,
-                                                                        calibration, progress, points=points)
+                                                                        calibration, progress, points=points,
+                                                                        given=exact)
     t.update(t_ref)
     t["total"] = time.perf_counter() - t0
     log.info("reconstruct: %.0f ms in all", 1000 * t["total"])
@@ -445,7 +449,8 @@ def run_fit(cloud_path, output, views_path=None, options=None, overwrite=False, 
         x = rest_on_plane(x, plane)
     if viewset is not None:
         X, refine_info, parts_info, quality, more, t = refine_on_views(x_fit, masks, viewset.views, opt, plane,
-                                                                        calibration_of(viewset), points=points)
+                                                                        calibration_of(viewset), points=points,
+                                                                        given=silhouettes_given(viewset))
         x = X if len(X) > 1 else X[0]
         timings.update(t)
         if parts_info:

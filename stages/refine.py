@@ -62,7 +62,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import cv2
 import numpy as np
@@ -111,15 +111,22 @@ class RefineOptions:
                                   prefixed=True, min=0.0, max=1.0)
     concavity_px: float = option(0.0, "Refine: bridge silhouette dents deeper than this (px) with chords of the "
                                  "convex hull (0: off, every boundary point counts).", min=0.0, max=1000.0)
-    retry_px: float = option(0.5, "Refine: a result whose boundary residuals, smoothed along the outline, miss by more "
-                             "than this (median px) is retried from more starts (noise averages out, a wrong fit "
-                             "does not).", min=0.0, max=1000.0)
+    retry_px: float | None = option(None, "Refine: a result whose boundary residuals, smoothed along the outline, "
+                                    "miss by more than this (median px) is retried from more starts (noise averages "
+                                    "out, a wrong fit does not) [default: 0.5 for segmented silhouettes, 0.2 for "
+                                    "given ones, which a right fit meets to a tenth of a pixel].",
+                                    kind="float", min=0.0, max=1000.0)
     retry_window: int = option(9, "Refine: boundary points averaged along the outline for that test.", min=1,
                                max=1000)
-    retry_tail_px: float = option(2.0, "Refine: ... or whose smoothed residuals miss by more than this at the 90th "
-                                  "percentile (a fit right along most of the outline and wrong along a part of it, "
-                                  "such as a box taken for a diamond).", min=0.0, max=1000.0)
+    retry_tail_px: float | None = option(None, "Refine: ... or whose smoothed residuals miss by more than this at "
+                                         "the 90th percentile (a fit right along most of the outline and wrong along "
+                                         "a part of it, such as a box taken for a diamond) [default: 2 for segmented "
+                                         "silhouettes, 1 for given ones].", kind="float", min=0.0, max=1000.0)
     retries: int = option(4, "Refine: further starts refined fully when retrying.",  min=0, max=100)
+    retry_done_px: float | None = option(None, "Refine: a retry whose smoothed residuals miss by at most this "
+                                         "(median px, and within the tail test) ends the retrying [default: 0.1 "
+                                         "for given silhouettes; 0 for segmented ones: every retry is refined].",
+                                         kind="float", min=0.0, max=1000.0)
     poses: bool = option(True, "Refine: correct each camera's orientation jointly with the shape (the views' poses "
                          "are never exact).", prefixed=True)
     pose_sigma: tuple | None = option(None, "Refine: prior on each camera's pose error, DEG,FRACTION: rotation about "
@@ -159,7 +166,19 @@ class RefineOptions:
                                           "by for that second search (views that agree need none: it costs a "
                                           "second refinement).", min=0.0, max=100.0)
 
+    def for_silhouettes(self, given):
+        """These options with the retry thresholds not set filled in for ``given`` (exact, not segmented)
+        silhouettes or segmented ones: a right fit meets exact silhouettes to a tenth of a pixel, so a
+        fit that misses them by 0.3 px is a wrong one (a tight carve's start, refined, stopped there on
+        3 of 20 of bench/bench_batch.py's captures at IoU 0.96-0.99, and is retried)."""
+        px, tail, done = RETRY_GIVEN if given else RETRY_SEGMENTED
+        return replace(self, retry_px=px if self.retry_px is None else self.retry_px,
+                       retry_tail_px=tail if self.retry_tail_px is None else self.retry_tail_px,
+                       retry_done_px=done if self.retry_done_px is None else self.retry_done_px)
 
+
+RETRY_SEGMENTED = (0.5, 2.0, 0.0)   # retry_px, retry_tail_px, retry_done_px: segmentation noise and pose error
+RETRY_GIVEN = (0.2, 1.0, 0.1)       # exact silhouettes
 DEFAULT_POSE_SIGMA = (0.2, 0.002)   # a well-calibrated arm: 0.2 deg about the camera centre, 0.2 % of the distance
 
 
@@ -988,10 +1007,14 @@ class _Refinement:
     def misfit(self, res):
         return systematic_rms(res.fun[:self.n_pts], self.views, self.opt.retry_window, "median")
 
-    def needs_retry(self, res):
-        return (self.misfit(res) > self.opt.retry_px
-                or systematic_rms(res.fun[:self.n_pts], self.views, self.opt.retry_window, "p90")
-                > self.opt.retry_tail_px)
+    def needs_retry(self, res, px=None):
+        """Does ``res`` miss the silhouettes by more than ``px`` (default: ``retry_px``; median of the
+        smoothed residuals) or by more than ``retry_tail_px`` at their 90th percentile?"""
+        opt = self.opt   # options not resolved by for_silhouettes: segmented silhouettes'
+        px = px if px is not None else (RETRY_SEGMENTED[0] if opt.retry_px is None else opt.retry_px)
+        tail = RETRY_SEGMENTED[1] if opt.retry_tail_px is None else opt.retry_tail_px
+        return (self.misfit(res) > px
+                or systematic_rms(res.fun[:self.n_pts], self.views, opt.retry_window, "p90") > tail)
 
     def to_x(self, R0, th):
         th, _ = tie_to_plane(th, R0, self.plane_n)
@@ -1031,6 +1054,8 @@ class _Refinement:
                 tried.append(label)
                 if res.cost < best[0].cost:
                     best = (res, label, R0)
+                if opt.retry_done_px and not self.needs_retry(best[0], opt.retry_done_px):
+                    break   # a right fit: the other starts cannot do better than the silhouettes' own pixels
         return (*best, probes, tried)
 
     def bounded_search(self, found, starts, progress):

@@ -292,6 +292,32 @@ def test_the_thesis_path_on_given_silhouettes_reproduces_table1(tmp_path, name, 
     assert ev["iou"] >= iou_at_least
 
 
+def test_given_silhouettes_retry_a_fit_that_misses_them_by_a_third_of_a_pixel(tmp_path):
+    """bench/bench_batch.py's capture 18 (3 views of 1280x960, 2.5 m away): the tight carve's start,
+    refined, stopped at 0.39 px (median, smoothed) from the exact silhouettes, IoU 0.964, under the
+    segmented silhouettes' retry bar (0.5 px); given silhouettes are retried above 0.2 px: IoU 0.998."""
+    from stages.sim.simulate import orthogonal_views, scene_from_dict, simulate_capture
+
+    p = dict(zip(("a1", "a2", "a3", "e1", "e2", "phi", "theta", "psi", "px", "py", "pz"),
+                 (0.2910425412447466, 0.22512938714588654, 0.15227466855387164, 1.3060780597683885,
+                  1.485728877452307, -1.8800127351969798, 1.7124993780381579, -1.3682220681514248,
+                  0.007435547053484495, 0.03913287534459278, -0.044218322598806564)))
+    scene = {"format": "shapesil.scene/1", "units": "m", "object": {"type": "superquadric", "params": p},
+             "camera": {"width": 1280, "height": 960, "fov_deg": 50},
+             "views": orthogonal_views(2.5, azimuth0_deg=170.311195484285)}
+    simulate_capture(scene_from_dict(scene), tmp_path / "cap")
+    r = CliRunner().invoke(cli, ["-q", "reconstruct", str(tmp_path / "cap"), "-o", str(tmp_path / "out")])
+    assert r.exit_code == 0, r.output
+    doc = json.loads((tmp_path / "out" / "superquadric.json").read_text())
+    refine = doc["fit"]["options"]["refine"]
+    assert refine["retry_px"] is None and refine["retry_done_px"] is None   # the defaults, as given
+    used = doc["fit"]["refine"]["options"]                                   # and what they came to
+    assert (used["retry_px"], used["retry_tail_px"], used["retry_done_px"]) == (0.2, 1.0, 0.1)
+    assert len(doc["fit"]["refine"]["starts_refined"]) > 1                 # it was retried
+    ev = json.loads(CliRunner().invoke(cli, ["evaluate", str(tmp_path / "out" / "superquadric.json")]).stdout)
+    assert ev["iou"] >= 0.997
+
+
 @pytest.fixture(scope="module")
 def ball_and_block(tmp_path_factory):
     """A ball and a block half a metre apart, three views, the cameras nearer the ball."""

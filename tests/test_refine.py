@@ -371,3 +371,11 @@ def test_support_of_a_superquadric_reaching_behind_the_camera_is_nan_not_huge():
         probe = SupportResiduals(P, [SimpleNamespace(u=u, h=np.full(3, 0.1), one_sided=np.zeros(3, bool))])
         r, J = probe(behind, np.eye(3), jac=True)
     assert np.all(np.abs(r) == 1e6) and np.all(J == 0)
+
+
+def test_given_silhouettes_are_retried_sooner_unless_the_options_say():
+    seg, given = RefineOptions().for_silhouettes(False), RefineOptions().for_silhouettes(True)
+    assert (seg.retry_px, seg.retry_tail_px, seg.retry_done_px) == (0.5, 2.0, 0.0)
+    assert (given.retry_px, given.retry_tail_px, given.retry_done_px) == (0.2, 1.0, 0.1)
+    mine = RefineOptions(retry_px=0.7, retry_done_px=0.0).for_silhouettes(True)
+    assert (mine.retry_px, mine.retry_tail_px, mine.retry_done_px) == (0.7, 1.0, 0.0)
