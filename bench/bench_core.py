@@ -100,7 +100,8 @@ def main():
     total = sum(med)
     print(f"\nmedian over scenes: carve {1e3 * med[0]:.1f} ms (target <= 20), fit {1e3 * med[1]:.1f} ms (<= 50), "
           f"refine {1e3 * med[2]:.1f} ms (<= 150), total {1e3 * total:.1f} ms")
-    print(f"ratio to the thesis's 0.3 s: {THESIS_S / total:.1f}x faster")
+    r = THESIS_S / total
+    print(f"ratio to the thesis's 0.3 s: {r:.2f} ({f'{r:.1f}x faster' if r >= 1 else f'{1 / r:.1f}x slower'})")
     print(f"voxel visual hull (128^3): median {1e3 * np.median([r[7] for r in rows]):.0f} ms, "
           f"median IoU {np.median([r[8] for r in rows]):.3f} vs ours {np.median([r[5] for r in rows]):.3f}")
     noisy_masks(args.noise_seeds)
