@@ -423,6 +423,14 @@ class UnionResiduals:
         return (r, J) if jac else r
 
 
+PLANE_SLACK = 0.005   # of the union's half-diagonal: how far a part may end below the table before the hinge
+
+
+def _lowest_gap(th, R0s, plane):
+    """The lowest of the parts' heights above ``plane`` (normalised frame) at theta (K, 11)."""
+    return min(plane_gap(t, local_rotation(R0, t[5:8])[0], np.zeros((3, 3, 3)), plane)[0] for t, R0 in zip(th, R0s))
+
+
 def refine_union(X0, silhouettes, options=None, refine_options=None, plane=None):
     """Refine the (K, 11) parts ``X0`` jointly against ``silhouettes`` (refine.ViewSilhouette
     list). Returns ((K, 11) parts, info)."""
@@ -439,7 +447,11 @@ def refine_union(X0, silhouettes, options=None, refine_options=None, plane=None)
     lo = np.tile(np.r_[[1e-3] * 3, [_E_MIN] * 2, [-np.inf] * 6], K)
     hi = np.tile(np.r_[[np.inf] * 3, [_E_MAX] * 2, [np.inf] * 6], K)
     th0 = np.clip(th0, lo + 1e-9, hi - 1e-9)
-    model = UnionResiduals(silhouettes, centre, scale, R0s, plane=plane)
+    # the silhouettes alone first: the table's hinge, stiff and kinked where a part touches it, held the
+    # parts of an L, a T or a hammer lying on a table in their starts (union IoU 0.75-0.79; 0.95-0.98
+    # without it, the parts then 0-2 mm into the table); then, if a part went below the table by more
+    # than a PLANE_SLACK of the size, a short solve with the hinge from there
+    model = UnionResiduals(silhouettes, centre, scale, R0s)
     loss = robust_loss(getattr(refine_options, "loss", "soft_l1"), model.n_data)
     f_scale = float(getattr(refine_options, "loss_scale", 1.0))
     # wild probes reach behind a camera (support() marks them NaN) and overflow on the way; the residuals
@@ -449,6 +461,15 @@ def refine_union(X0, silhouettes, options=None, refine_options=None, plane=None)
         r0 = model(th0)
         sol = least_squares(lambda t: model(t), th0, jac=lambda t: model(t, jac=True)[1], bounds=(lo, hi),
                             loss=loss, f_scale=f_scale, max_nfev=opt.evaluations)  # x_scale="jac" stalled (xtol) on sharp parts
+        nfev = sol.nfev
+        if plane is not None:
+            hinged = UnionResiduals(silhouettes, centre, scale, R0s, plane=plane)
+            if _lowest_gap(sol.x.reshape(K, 11), R0s, hinged.plane) < -PLANE_SLACK:
+                sol = least_squares(lambda t: hinged(t), sol.x, jac=lambda t: hinged(t, jac=True)[1],
+                                    bounds=(lo, hi), loss=robust_loss(getattr(refine_options, "loss", "soft_l1"),
+                                                                      hinged.n_data),
+                                    f_scale=f_scale, max_nfev=max(10, opt.evaluations // 4))
+                nfev += sol.nfev
     th = sol.x.reshape(K, 11)
     X = []
     for j in range(K):
@@ -456,7 +477,7 @@ def refine_union(X0, silhouettes, options=None, refine_options=None, plane=None)
         X.append(sq.from_pose(th[j, 0:3] * scale, th[j, 3:5], R, th[j, 8:11] * scale + centre))
     res = sol.fun[:model.n_data]
     info = {"rms_before_px": float(np.sqrt(np.mean(r0[:model.n_data] ** 2))),
-            "rms_after_px": float(np.sqrt(np.mean(res ** 2))), "evaluations": int(sol.nfev),
+            "rms_after_px": float(np.sqrt(np.mean(res ** 2))), "evaluations": int(nfev),
             "robust_cost": float(sol.cost), "boundary_points": int(model.n_data)}
     return np.array(X), info
 
