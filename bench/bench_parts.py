@@ -18,7 +18,11 @@ stratified sampling of their joint box, ``stages/evaluate.grid_iou``'s method), 
 IoU (the recovered union moved so its centroid is the truth's), the parts found
 against the true count (mean found, exact, over, under), the time of one
 reconstruction (in-process, median and p90), and the confidence's "confident wrong"
-(confidence >= 0.5 with union IoU < 0.85). ``--parts`` is handed to
+(confidence >= 0.5 with union IoU < 0.85), and the planner's best grasp judged on the
+true union (``stages/sim/grasp_judge.py``): top-1 and robust success over the scenes
+the gripper can hold at all, and "no grasp" over those it cannot (the judge's own
+search, ``grasp_judge.holding_grasp``, finds nothing that holds: e.g. two balls each
+wider than the gripper opens, where planning nothing is right). ``--parts`` is handed to
 ``ReconstructOptions.parts`` when this checkout's reconstruct has it (otherwise every
 result is one superquadric, and the header says so): ``--parts 1`` is the
 single-superquadric baseline.
@@ -121,7 +125,7 @@ from stages.confidence import logit_from  # noqa: E402
 from stages.parts import PartsOptions  # noqa: E402
 from stages.reconstruct import ReconstructOptions, reconstruct_viewset  # noqa: E402
 from stages.sim import parts_suite as ps  # noqa: E402
-from stages.sim.grasp_judge import judge_record, true_object  # noqa: E402
+from stages.sim.grasp_judge import holding_grasp, judge_record, true_object  # noqa: E402
 
 import confidence_fit  # noqa: E402  (bench/, beside this script)
 from seed_lists import each, parse_seeds  # noqa: E402  (bench/, beside this script)
@@ -277,15 +281,31 @@ def scene_row(seed, family, condition, views, placement, parts, max_parts, peer,
 def grasp_top1(X, quality, cap, seed):
     """The planner's best grasp on the reconstructed parts, judged on the TRUE union
     (stages.sim.grasp_judge: its mesh and surface samples, never a superquadric), with
-    the built-in gripper and, on a table, the table as the obstacle."""
+    the built-in gripper and, on a table, the table as the obstacle; and whether the
+    true union can be held at all (``holdable``: the planner's grasp holds, or the
+    judge's own search, ``grasp_judge.holding_grasp``, finds one): where nothing
+    holds it (two balls each wider than the gripper opens), planning no grasp is
+    the right answer."""
     plane = None if cap.support_plane is None else np.asarray(cap.support_plane, float)
     plan = plan_grasps(X, preset(), plane, quality, GraspOptions(top=1))
-    if not plan.grasps:
-        return {"grasp_ok": False, "grasp_robust": False, "grasp_part": None, "grasp_planned": False}
     obj = true_object(cap.scene.solid, plane)
-    j = judge_record(obj, preset(), plan.grasps[0], np.random.default_rng(seed))
-    return {"grasp_ok": bool(j["ok"]), "grasp_robust": bool(j["robust"]), "grasp_planned": True,
-            "grasp_part": plan.grasps[0].get("part")}
+    out = {"grasp_ok": False, "grasp_robust": False, "grasp_part": None, "grasp_planned": bool(plan.grasps)}
+    if plan.grasps:
+        j = judge_record(obj, preset(), plan.grasps[0], np.random.default_rng(seed))
+        out.update(grasp_ok=bool(j["ok"]), grasp_robust=bool(j["robust"]), grasp_part=plan.grasps[0].get("part"))
+    out["holdable"] = out["grasp_ok"] or holding_grasp(obj, preset(), np.random.default_rng(seed)) is not None
+    return out
+
+
+def grasp_columns(g):
+    """(top-1 ok, robust) over the holdable scenes and "no grasp" over the unholdable, as table cells."""
+    hold = [r for r in g if r.get("holdable", True)]
+    unhold = [r for r in g if not r.get("holdable", True)]
+
+    def pct(rows, key, want=True):
+        return f"{100 * np.mean([bool(r.get(key, False)) == want for r in rows]):.0f} % of {len(rows)}" if rows else "-"
+
+    return pct(hold, "grasp_ok"), pct(hold, "grasp_robust"), pct(unhold, "grasp_planned", want=False)
 
 
 def key(r):
@@ -325,7 +345,8 @@ def condition_name(c, v, p):
 
 def table(rows, peer):
     head = ("| condition | scenes | union IoU mean | min | shape IoU mean | min | parts found (mean) | exact | over | under "
-            "| time median s | p90 s | CPU median s | confident wrong | grasp top-1 ok | robust |" + (" peer IoU mean | min | peer parts (mean) |" if peer else ""))
+            "| time median s | p90 s | CPU median s | confident wrong | grasp top-1 ok (holdable) | robust "
+            "| no grasp (unholdable) |" + (" peer IoU mean | min | peer parts (mean) |" if peer else ""))
     print(head)
     print("|" + " --- |" * (head.count("|") - 1))
     groups = {}
@@ -350,8 +371,7 @@ def summary_row(name, g, peer):
            f"| {found.mean():.2f} (true {true.mean():.2f}) | {100 * np.mean(found == true):.0f} % "
            f"| {100 * np.mean(found > true):.0f} % | {100 * np.mean(found < true):.0f} % "
            f"| {np.median(t):.2f} | {np.percentile(t, 90):.2f} | {np.median(cpu):.2f} | {wrong} of {len(g)} "
-           f"| {100 * np.mean([r.get('grasp_ok', False) for r in g]):.0f} % "
-           f"| {100 * np.mean([r.get('grasp_robust', False) for r in g]):.0f} % |")
+           f"| {' | '.join(grasp_columns(g))} |")
     if peer:
         pi = np.array([r.get("peer_iou", np.nan) for r in g])
         pk = np.array([r.get("peer_parts", np.nan) for r in g])
@@ -361,7 +381,7 @@ def summary_row(name, g, peer):
 
 def family_table(rows, peer):
     head = ("| family | true parts | scenes | union IoU mean | min | shape IoU mean | parts found (mean) | exact "
-            "| grasp top-1 ok |") + (
+            "| grasp top-1 ok (holdable) | no grasp (unholdable) |") + (
         " peer IoU mean |" if peer else "")
     print(head)
     print("|" + " --- |" * (head.count("|") - 1))
@@ -375,7 +395,7 @@ def family_table(rows, peer):
         tp = f"{true.min()}" if true.min() == true.max() else f"{true.min()}-{true.max()}"
         line = (f"| {fam} | {tp} | {len(g)} | {iou.mean():.3f} | {iou.min():.3f} | "
                 f"{np.mean([r['shape_iou'] for r in g]):.3f} | {found.mean():.2f} | {100 * np.mean(found == true):.0f} % "
-                f"| {100 * np.mean([r.get('grasp_ok', False) for r in g]):.0f} % |")
+                f"| {grasp_columns(g)[0]} | {grasp_columns(g)[2]} |")
         if peer:
             line += f" {np.mean([r.get('peer_iou', np.nan) for r in g]):.3f} |"
         print(line)

@@ -21,8 +21,8 @@ from stages.geometry import superquadric as sq
 from stages.geometry.plane import horizontal
 from stages.geometry.poses import invert, make_transform, rot_x, rot_z
 from stages.geometry.rotations import matrix_from_rotvec
-from stages.geometry.solids import Box, Cylinder
-from stages.sim.grasp_judge import judge, judge_record, true_object
+from stages.geometry.solids import Box, Cylinder, Ellipsoid
+from stages.sim.grasp_judge import holding_grasp, judge, judge_record, true_object
 
 PANDA = preset("panda")
 TABLE = horizontal(0.0)
@@ -236,6 +236,25 @@ def test_the_judge_sees_a_finger_buried_in_a_solid():
     T = make_transform(None, [0.5, 0.0, 0.1])
     r = judge(obj, PANDA, T, 0.05, 0.0)
     assert not r["corridor_clear"] and not r["palm_clear"]
+
+
+def test_the_judge_finds_a_holding_grasp_where_one_exists_and_none_where_none_does():
+    # the oracle of bench_parts' "holdable": a search by the judge alone, on the true mesh
+    for solid, table in ((Ellipsoid([0.03, 0.03, 0.03], make_transform(None, [0.5, 0.0, 0.2])), None),
+                         (Box([0.06, 0.04, 0.10], make_transform(None, [0.5, 0.0, 0.05])), TABLE),
+                         (_hammer()[0], TABLE)):
+        obj = true_object(solid, table)
+        g = holding_grasp(obj, PANDA, np.random.default_rng(0))
+        assert g is not None and judge_record(obj, PANDA, g)["ok"]
+        assert g["opening"] <= PANDA.max_opening
+    # 82 mm across every way (the panda opens 80 mm): nothing holds it, in the air or on the table
+    for table in (None, TABLE):
+        ball = Ellipsoid([0.041, 0.041, 0.041], make_transform(None, [0.5, 0.0, 0.041 if table is not None else 0.2]))
+        assert holding_grasp(true_object(ball, table), PANDA, np.random.default_rng(0)) is None
+    # a 2 cm slab flat on the table: narrow only across its thickness, where the fingers would meet the table
+    slab = Box([0.12, 0.12, 0.02], make_transform(None, [0.5, 0.0, 0.01]))
+    assert holding_grasp(true_object(slab, TABLE), PANDA, np.random.default_rng(0)) is None
+    assert holding_grasp(true_object(slab, None), PANDA, np.random.default_rng(0)) is not None
 
 
 # --- files -------------------------------------------------------------------------------------------

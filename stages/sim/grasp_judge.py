@@ -106,8 +106,9 @@ def closing_line_hits(obj, origin, direction):
 
 
 def judge(obj, gripper, world_from_grasp, opening, approach_distance, retreat_direction=None, retreat_distance=0.0,
-          mu=MU):
-    """Judge one grasp on the true object; returns a dict of the criteria (``ok`` is all of them)."""
+          mu=MU, stop_early=False):
+    """Judge one grasp on the true object; returns a dict of the criteria (``ok`` is all of them;
+    ``stop_early``: the corridors are not looked at once the line or the table fails it)."""
     T = np.asarray(world_from_grasp, float)
     R, o = T[:3, :3], T[:3, 3]
     y = R[:, 1]
@@ -125,17 +126,6 @@ def judge(obj, gripper, world_from_grasp, opening, approach_distance, retreat_di
         ang = [math.degrees(math.acos(min(1.0, -(n_lo @ y)))), math.degrees(math.acos(min(1.0, n_hi @ y)))]
         out["normal_angles_deg"] = ang
         out["friction_ok"] = max(ang) <= math.degrees(math.atan(max(mu, 0.0)))
-    boxes = finger_and_palm_boxes(gripper, opening, approach_distance)
-    q = (obj.surface - o) @ R
-    clear = []
-    for lo, hi in boxes:
-        inside = np.all((q >= lo) & (q <= hi), axis=1).any()
-        if not inside:  # a box buried in the solid has no surface point inside: probe its own points
-            g = np.stack(np.meshgrid(*[np.linspace(lo[i], hi[i], 4) for i in range(3)], indexing="ij"), -1)
-            inside = bool(obj.solid.contains(g.reshape(-1, 3) @ R.T + o).any())
-        clear.append(not inside)
-    out["corridor_clear"] = clear[0] and clear[1]
-    out["palm_clear"] = clear[2]
     if obj.table is not None:
         n, d = obj.table[:3], obj.table[3]
         moments = []
@@ -147,6 +137,20 @@ def judge(obj, gripper, world_from_grasp, opening, approach_distance, retreat_di
         heights = np.concatenate(moments) @ n + d
         out["lowest_corner"] = float(heights.min())
         out["table_clear"] = bool(heights.min() >= TABLE_CLEARANCE - 1e-12)
+    if stop_early and not (out["meets"] and out["width_ok"] and out["friction_ok"] and out["table_clear"]):
+        out["ok"] = False
+        return out
+    boxes = finger_and_palm_boxes(gripper, opening, approach_distance)
+    q = (obj.surface - o) @ R
+    clear = []
+    for lo, hi in boxes:
+        inside = np.all((q >= lo) & (q <= hi), axis=1).any()
+        if not inside:  # a box buried in the solid has no surface point inside: probe its own points
+            g = np.stack(np.meshgrid(*[np.linspace(lo[i], hi[i], 4) for i in range(3)], indexing="ij"), -1)
+            inside = bool(obj.solid.contains(g.reshape(-1, 3) @ R.T + o).any())
+        clear.append(not inside)
+    out["corridor_clear"] = clear[0] and clear[1]
+    out["palm_clear"] = clear[2]
     out["ok"] = bool(out["meets"] and out["width_ok"] and out["friction_ok"] and out["corridor_clear"]
                      and out["palm_clear"] and out["table_clear"])
     return out
@@ -185,3 +189,42 @@ def judge_record(obj, gripper, grasp, rng=None, trials=25):
     passed, n = robust(obj, *args, rng=rng, trials=trials)
     return {"ok": nominal["ok"], "robust": passed >= (n + 1) // 2, "robust_passed": passed, "trials": n,
             "nominal": nominal}
+
+
+def holding_grasp(obj, gripper, rng=None, lines=400, turns=8, depths=(0.0, 0.005), approach_distance=0.05,
+                  retreat_distance=0.10):
+    """Can the gripper hold the true object at all? A search by this judge alone (no
+    planner, no superquadric): closing lines along the normals of ``lines`` surface
+    triangles drawn by area, each closed at the midpoint of its outermost hits, and
+    ``turns`` approach directions about it, the fingers reaching to it or ``depths``
+    (m) short of it (a handle lying on a table is held above its axis); returns the first grasp that passes
+    ``judge`` (a record ``judge_record`` reads) or None when none of them does (the
+    object is too wide everywhere, or every narrow place is blocked by another part or
+    the table)."""
+    rng = rng if rng is not None else np.random.default_rng(0)
+    area = 0.5 * np.linalg.norm(np.cross(obj.tri[:, 1] - obj.tri[:, 0], obj.tri[:, 2] - obj.tri[:, 0]), axis=1)
+    picks = rng.choice(len(obj.tri), size=min(lines, len(obj.tri)), replace=False, p=area / area.sum())
+    up = None if obj.table is None else obj.table[:3] / np.linalg.norm(obj.table[:3])
+    for i in picks:
+        y = obj.tri_n[i] / np.linalg.norm(obj.tri_n[i])
+        ts, _ = closing_line_hits(obj, obj.tri[i].mean(axis=0), y)
+        if len(ts) < 2 or ts[-1] - ts[0] > gripper.max_opening - WIDTH_SLACK:
+            continue
+        width = float(ts[-1] - ts[0])
+        o = obj.tri[i].mean(axis=0) + 0.5 * (ts[0] + ts[-1]) * y
+        opening = min(gripper.max_opening, width + WIDTH_SLACK + 0.01)
+        a = np.cross(y, [1.0, 0.0, 0.0] if abs(y[0]) < 0.9 else [0.0, 1.0, 0.0])
+        a /= np.linalg.norm(a)
+        b = np.cross(y, a)
+        for k in range(turns):
+            ang = 2 * math.pi * k / turns
+            z = math.cos(ang) * a + math.sin(ang) * b
+            lift = up if up is not None else -z
+            for d in depths:
+                T = np.eye(4)
+                T[:3, :3] = np.column_stack([np.cross(y, z), y, z])
+                T[:3, 3] = o - d * z
+                if judge(obj, gripper, T, opening, approach_distance, lift, retreat_distance, stop_early=True)["ok"]:
+                    return {"world_from_grasp": T, "opening": opening, "approach_distance": approach_distance,
+                            "retreat": {"direction": lift, "distance": retreat_distance}}
+    return None
