@@ -336,6 +336,14 @@ def moment_superquadric(points):
 
 # --- 3. the union refined on the silhouettes ---------------------------------------------------------
 
+# the hinge's weight: a part 1 % of the union's half-diagonal into the table costs as much as every boundary
+# point 0.2 px off. Stiffer (the focal length over the square root of the parts, some 40 times this), it
+# held the parts of an L, a T and a hammer lying on a table in their starts (union IoU 0.75-0.79, tuning
+# seeds 2, 4, 5, ideal, 3 views); with none, a stool's legs slid into the table under realistic
+# silhouettes (0.18 where the stiff hinge found 0.68)
+TABLE_HINGE = 20.0
+
+
 class UnionResiduals:
     """Signed pixel distances of every view's silhouette boundary points to the outline
     of the union of K parts (the smallest of the distances to the parts' outlines),
@@ -407,7 +415,7 @@ class UnionResiduals:
         r = np.clip(np.nan_to_num(r, nan=1e6, posinf=1e6, neginf=-1e6), -1e6, 1e6)
         if self.plane is not None:  # no part below the table: a hinge on each part's gap
             extra_r, extra_J = [], []
-            w = self.f_mean * math.sqrt(n / self.K)
+            w = TABLE_HINGE * math.sqrt(n)
             for j in range(self.K):
                 R, dR = rots[j]
                 g, dg = plane_gap(th[j], R, dR, self.plane)
@@ -421,14 +429,6 @@ class UnionResiduals:
         J = np.nan_to_num(J, nan=0.0, posinf=0.0, neginf=0.0)
         self.cache = (theta.copy(), r, J)
         return (r, J) if jac else r
-
-
-PLANE_SLACK = 0.005   # of the union's half-diagonal: how far a part may end below the table before the hinge
-
-
-def _lowest_gap(th, R0s, plane):
-    """The lowest of the parts' heights above ``plane`` (normalised frame) at theta (K, 11)."""
-    return min(plane_gap(t, local_rotation(R0, t[5:8])[0], np.zeros((3, 3, 3)), plane)[0] for t, R0 in zip(th, R0s))
 
 
 def refine_union(X0, silhouettes, options=None, refine_options=None, plane=None):
@@ -447,11 +447,7 @@ def refine_union(X0, silhouettes, options=None, refine_options=None, plane=None)
     lo = np.tile(np.r_[[1e-3] * 3, [_E_MIN] * 2, [-np.inf] * 6], K)
     hi = np.tile(np.r_[[np.inf] * 3, [_E_MAX] * 2, [np.inf] * 6], K)
     th0 = np.clip(th0, lo + 1e-9, hi - 1e-9)
-    # the silhouettes alone first: the table's hinge, stiff and kinked where a part touches it, held the
-    # parts of an L, a T or a hammer lying on a table in their starts (union IoU 0.75-0.79; 0.95-0.98
-    # without it, the parts then 0-2 mm into the table); then, if a part went below the table by more
-    # than a PLANE_SLACK of the size, a short solve with the hinge from there
-    model = UnionResiduals(silhouettes, centre, scale, R0s)
+    model = UnionResiduals(silhouettes, centre, scale, R0s, plane=plane)
     loss = robust_loss(getattr(refine_options, "loss", "soft_l1"), model.n_data)
     f_scale = float(getattr(refine_options, "loss_scale", 1.0))
     # wild probes reach behind a camera (support() marks them NaN) and overflow on the way; the residuals
@@ -462,14 +458,6 @@ def refine_union(X0, silhouettes, options=None, refine_options=None, plane=None)
         sol = least_squares(lambda t: model(t), th0, jac=lambda t: model(t, jac=True)[1], bounds=(lo, hi),
                             loss=loss, f_scale=f_scale, max_nfev=opt.evaluations)  # x_scale="jac" stalled (xtol) on sharp parts
         nfev = sol.nfev
-        if plane is not None:
-            hinged = UnionResiduals(silhouettes, centre, scale, R0s, plane=plane)
-            if _lowest_gap(sol.x.reshape(K, 11), R0s, hinged.plane) < -PLANE_SLACK:
-                sol = least_squares(lambda t: hinged(t), sol.x, jac=lambda t: hinged(t, jac=True)[1],
-                                    bounds=(lo, hi), loss=robust_loss(getattr(refine_options, "loss", "soft_l1"),
-                                                                      hinged.n_data),
-                                    f_scale=f_scale, max_nfev=max(10, opt.evaluations // 4))
-                nfev += sol.nfev
     th = sol.x.reshape(K, 11)
     X = []
     for j in range(K):
