@@ -152,6 +152,26 @@ def test_auto_finds_the_parts_of_objects_one_superquadric_cannot_describe(name, 
 
 
 @pytest.mark.slow
+def test_an_L_lying_on_the_table_is_fitted_to_the_views_then_kept_above_the_table():
+    """The table's hinge, 40 times stiffer, held the union in its start: union IoU 0.717 (2 parts); soft, 0.983
+    (3 parts, the lowest 0.2-0.4 mm into the table): measured, exact silhouettes."""
+    from stages.refine import plane_gap
+
+    s, t, w = 0.15, 0.04, 0.06
+    obj = {"type": "union", "parts": [   # the profile horizontal, 6 cm tall
+        {"type": "box", "size": [s, t, w], "pose": {"position": [0, t / 2, w / 2]}},
+        {"type": "box", "size": [t, s, w], "pose": {"position": [(s - t) / 2, s / 2, w / 2]}}]}
+    sc, vs, masks = capture(obj)
+    res = reconstruct_viewset(vs, ReconstructOptions(support_plane=(0.0, 0.0, 1.0, 0.0)), masks=masks)
+    lo, hi = res.points.min(axis=0) - 0.02, res.points.max(axis=0) + 0.02
+    assert len(res.parts) in (2, 3)
+    assert union_iou(res.parts, sc.solid, lo, hi) > 0.97
+    for x in res.parts:   # no part a millimetre into the table
+        gap = plane_gap(np.r_[x[:5], 0, 0, 0, x[8:11]], sq.rotation(x), np.zeros((3, 3, 3)), np.array([0, 0, 1.0, 0]))
+        assert gap[0] > -0.001
+
+
+@pytest.mark.slow
 def test_forced_counts_and_the_file(tmp_path):
     sc = scene_from_dict(centred_orthogonal(balls(), 0.5, camera=CAMERA))
     simulate_capture(sc, tmp_path / "cap")
