@@ -457,7 +457,6 @@ def refine_union(X0, silhouettes, options=None, refine_options=None, plane=None)
         r0 = model(th0)
         sol = least_squares(lambda t: model(t), th0, jac=lambda t: model(t, jac=True)[1], bounds=(lo, hi),
                             loss=loss, f_scale=f_scale, max_nfev=opt.evaluations)  # x_scale="jac" stalled (xtol) on sharp parts
-        nfev = sol.nfev
     th = sol.x.reshape(K, 11)
     X = []
     for j in range(K):
@@ -465,7 +464,7 @@ def refine_union(X0, silhouettes, options=None, refine_options=None, plane=None)
         X.append(sq.from_pose(th[j, 0:3] * scale, th[j, 3:5], R, th[j, 8:11] * scale + centre))
     res = sol.fun[:model.n_data]
     info = {"rms_before_px": float(np.sqrt(np.mean(r0[:model.n_data] ** 2))),
-            "rms_after_px": float(np.sqrt(np.mean(res ** 2))), "evaluations": int(nfev),
+            "rms_after_px": float(np.sqrt(np.mean(res ** 2))), "evaluations": int(sol.nfev),
             "robust_cost": float(sol.cost), "boundary_points": int(model.n_data)}
     return np.array(X), info
 

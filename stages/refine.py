@@ -887,7 +887,9 @@ def refine(x0, views, options=None, camera_sigma=None, progress=None, plane=None
     # that reaches the user's stderr
     with np.errstate(all="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        return _refine(x0, views, options or RefineOptions(), camera_sigma, progress, plane, calibration)
+        # thresholds left unset by the caller (RefineOptions.for_silhouettes): segmented silhouettes'
+        return _refine(x0, views, (options or RefineOptions()).for_silhouettes(False), camera_sigma, progress, plane,
+                       calibration)
 
 
 def pose_prior(views, centre, opt, calibration=None):
@@ -1010,11 +1012,9 @@ class _Refinement:
     def needs_retry(self, res, px=None):
         """Does ``res`` miss the silhouettes by more than ``px`` (default: ``retry_px``; median of the
         smoothed residuals) or by more than ``retry_tail_px`` at their 90th percentile?"""
-        opt = self.opt   # options not resolved by for_silhouettes: segmented silhouettes'
-        px = px if px is not None else (RETRY_SEGMENTED[0] if opt.retry_px is None else opt.retry_px)
-        tail = RETRY_SEGMENTED[1] if opt.retry_tail_px is None else opt.retry_tail_px
-        return (self.misfit(res) > px
-                or systematic_rms(res.fun[:self.n_pts], self.views, opt.retry_window, "p90") > tail)
+        opt = self.opt
+        return (self.misfit(res) > (opt.retry_px if px is None else px)
+                or systematic_rms(res.fun[:self.n_pts], self.views, opt.retry_window, "p90") > opt.retry_tail_px)
 
     def to_x(self, R0, th):
         th, _ = tie_to_plane(th, R0, self.plane_n)
