@@ -448,9 +448,8 @@ def run_fit(cloud_path, output, views_path=None, options=None, overwrite=False, 
     if plane is not None:
         x = rest_on_plane(x, plane)
     if viewset is not None:
-        X, refine_info, parts_info, quality, more, t = refine_on_views(x_fit, masks, viewset.views, opt, plane,
-                                                                        calibration_of(viewset), points=points,
-                                                                        given=silhouettes_given(viewset))
+        X, refine_info, parts_info, quality, more, t = refine_on_views(
+            x_fit, masks, viewset.views, opt, plane, calibration_of(viewset), points=points, given=silhouettes_given(viewset))
         x = X if len(X) > 1 else X[0]
         timings.update(t)
         if parts_info:
