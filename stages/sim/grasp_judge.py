@@ -197,21 +197,22 @@ def holding_grasp(obj, gripper, rng=None, lines=400, turns=8, depths=(0.0, 0.005
     planner, no superquadric): closing lines along the normals of ``lines`` surface
     triangles drawn by area, each closed at the midpoint of its outermost hits, and
     ``turns`` approach directions about it, the fingers reaching to it or ``depths``
-    (m) short of it (a handle lying on a table is held above its axis); returns the first grasp that passes
-    ``judge`` (a record ``judge_record`` reads) or None when none of them does (the
-    object is too wide everywhere, or every narrow place is blocked by another part or
-    the table)."""
+    (m) short of it (a handle lying on a table is held above its axis); returns the
+    first grasp that passes ``judge`` (a record ``judge_record`` reads) or None when
+    none of them does (the object is too wide everywhere, or every narrow place is
+    blocked by another part or the table)."""
     rng = rng if rng is not None else np.random.default_rng(0)
     area = 0.5 * np.linalg.norm(np.cross(obj.tri[:, 1] - obj.tri[:, 0], obj.tri[:, 2] - obj.tri[:, 0]), axis=1)
     picks = rng.choice(len(obj.tri), size=min(lines, len(obj.tri)), replace=False, p=area / area.sum())
     up = None if obj.table is None else obj.table[:3] / np.linalg.norm(obj.table[:3])
     for i in picks:
         y = obj.tri_n[i] / np.linalg.norm(obj.tri_n[i])
-        ts, _ = closing_line_hits(obj, obj.tri[i].mean(axis=0), y)
+        c = obj.tri[i].mean(axis=0)
+        ts, _ = closing_line_hits(obj, c, y)
         if len(ts) < 2 or ts[-1] - ts[0] > gripper.max_opening - WIDTH_SLACK:
             continue
         width = float(ts[-1] - ts[0])
-        o = obj.tri[i].mean(axis=0) + 0.5 * (ts[0] + ts[-1]) * y
+        o = c + 0.5 * (ts[0] + ts[-1]) * y
         opening = min(gripper.max_opening, width + WIDTH_SLACK + 0.01)
         a = np.cross(y, [1.0, 0.0, 0.0] if abs(y[0]) < 0.9 else [0.0, 1.0, 0.0])
         a /= np.linalg.norm(a)
