@@ -197,38 +197,74 @@ def visual_hull(masks, views, points, voxels=48, plane=None, pad=0.08):
 _CORNERS = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])
 
 
-def _filled_fraction(idx):
-    """|piece| / volume of the convex hull of its voxels taken as unit cubes: 1 for a box.
+def _line_extremes(grid):
+    """Occupied voxels of ``grid`` that are the first or last along every grid line through them: a
+    superset of the vertices of the hull of the occupied centres (a voxel between two others on one
+    line is their convex combination), far fewer than the boundary voxels."""
+    keep = grid.copy()
+    for ax in range(3):
+        n = grid.shape[ax]
+        any_ = grid.any(axis=ax)
+        first = np.argmax(grid, axis=ax)
+        last = n - 1 - np.argmax(np.flip(grid, axis=ax), axis=ax)
+        ends = np.zeros_like(grid)
+        where = np.nonzero(any_)
+        for at in (first, last):
+            sel = list(where)
+            sel.insert(ax, at[where])
+            ends[tuple(sel)] = True
+        keep &= ends
+    return np.argwhere(keep)
 
-    Only the piece's boundary voxels can be extreme, so the hull is taken of their corners."""
+
+def _filled_fraction(idx):
+    """|piece| / volume of the convex hull of its voxels taken as unit cubes: 1 for a box."""
     if len(idx) < 8:
         return 1.0
     lo = idx.min(axis=0)
-    grid = np.zeros(idx.max(axis=0) - lo + 3, bool)
-    local = idx - lo + 1
-    grid[tuple(local.T)] = True
-    inner = ndimage.binary_erosion(grid)
-    edge = local[~inner[tuple(local.T)]]
-    if len(edge) > 4000:
-        edge = edge[np.random.default_rng(0).choice(len(edge), 4000, replace=False)]
+    grid = np.zeros(idx.max(axis=0) - lo + 1, bool)
+    grid[tuple((idx - lo).T)] = True
+    ext = _line_extremes(grid)
     try:
-        # hull(centres + cube) = hull(vertices of hull(centres) + cube corners): the same volume from
-        # far fewer points than every edge voxel's eight corners
-        vert = edge[ConvexHull(edge).vertices]
-        h = ConvexHull((vert[:, None, :] + _CORNERS[None]).reshape(-1, 3))
+        h = ConvexHull(ext)
+        vert = ext[h.vertices]
+        # hull(centres) + a unit cube, a Minkowski sum with three unit segments (Steiner): its volume is
+        # the hull's, plus the areas of its shadows along the three axes, plus its three extents, plus 1
+        # (a box a x b x c: (a+1)(b+1)(c+1)); three plane hulls instead of one of every vertex's corners
+        volume = h.volume + float(np.ptp(vert, axis=0).sum()) + 1.0
+        for drop in range(3):
+            volume += _shadow_area(np.delete(vert, drop, axis=1))
     except QhullError:  # the centres are flat (one voxel thick): the corners still span a volume
         try:
-            h = ConvexHull((edge[:, None, :] + _CORNERS[None]).reshape(-1, 3))
+            volume = ConvexHull((ext[:, None, :] + _CORNERS[None]).reshape(-1, 3)).volume
         except QhullError:
             return 1.0
-    return float(min(1.0, len(idx) / h.volume))
+    return float(min(1.0, len(idx) / volume))
+
+
+def _shadow_area(xy):
+    """Area of the convex hull of (M, 2) points (0 when they are collinear)."""
+    try:
+        return float(ConvexHull(xy).volume)
+    except QhullError:
+        return 0.0
 
 
 def _components(idx, shape, min_voxels):
-    grid = np.zeros(shape, bool)
-    grid[tuple(idx.T)] = True
+    """The 26-connected pieces (each (M, 3) indices) of the voxels ``idx`` in a grid of ``shape``,
+    those under ``min_voxels`` dropped; labelled inside the voxels' bounding box."""
+    if len(idx) == 0:
+        return []
+    lo = idx.min(axis=0)
+    grid = np.zeros(idx.max(axis=0) - lo + 1, bool)
+    grid[tuple((idx - lo).T)] = True
     lab, n = ndimage.label(grid, structure=np.ones((3, 3, 3)))
-    out = [np.argwhere(lab == k) for k in range(1, n + 1)]
+    if n == 1:
+        return [np.argwhere(grid) + lo] if len(idx) >= min_voxels else []
+    order = np.argsort(lab, axis=None, kind="stable")
+    flat = lab.ravel()[order]
+    starts = np.searchsorted(flat, np.arange(1, n + 2))
+    out = [np.column_stack(np.unravel_index(order[starts[k - 1]:starts[k]], grid.shape)) + lo for k in range(1, n + 1)]
     return [c for c in out if len(c) >= min_voxels]
 
 
@@ -371,47 +407,39 @@ class UnionResiduals:
             pl = np.asarray(plane, float)
             self.plane = np.array([*pl[:3], (pl[3] + pl[:3] @ centre) / scale])
         self.cache = (None, None, None)
-        # warm starts for each part's support values (Newton's), as refine.OutlineResiduals keeps them; not
-        # its windowed search for the nearest edges: a union's parts move far enough between evaluations
-        # that the window missed the nearest edge, and the L took a third part
-        self.warm = [None] * self.K
+        # warm starts for the parts' support values (Newton's), as refine.OutlineResiduals keeps them; not
+        # its windowed search about last time's nearest edges: a union's parts move far enough between
+        # evaluations that the window missed the nearest edge, and the L took a third part
+        self.warm = None
 
     def __call__(self, theta, jac=False):
         if self.cache[0] is not None and np.array_equal(self.cache[0], theta):
             return (self.cache[1], self.cache[2]) if jac else self.cache[1]
         th = theta.reshape(self.K, 11)
-        n = self.n_data
-        best = np.full(n, np.inf)
-        owner = np.zeros(n, int)
-        best_u = np.zeros((n, 2))
-        best_q = np.zeros((n, 2))
-        rots = []
-        for j in range(self.K):
-            R, dR = local_rotation(self.R0s[j], th[j, 5:8])
-            rots.append((R, dR))
-            h, touch, _ = self.P.support(self.vi_poly, self.u_all, th[j], R, h_start=self.warm[j])
-            self.warm[j] = h if np.all(np.isfinite(h)) else None
-            for i, pts in enumerate(self.points):
-                rows = self.vi_pts == i
-                poly = touch[i * self.k:(i + 1) * self.k]
-                u, q, _ = nearest_directions(pts, poly, self.u_poly)
-                d = np.einsum("ij,ij->i", u, pts - q)
-                sel = np.flatnonzero(rows)
-                better = d < best[sel]
-                idx = sel[better]
-                best[idx], owner[idx], best_u[idx], best_q[idx] = d[better], j, u[better], q[better]
-        r = np.empty(n)
-        J = np.zeros((n, 11 * self.K))
-        for j in range(self.K):
-            rows = np.flatnonzero(owner == j)
-            if not len(rows):
-                continue
-            R, dR = rots[j]
-            u = best_u[rows]
-            hp, _, Jj = self.P.support(self.vi_pts[rows], u, th[j], R, dR,
-                                       h_start=np.einsum("ij,ij->i", u, best_q[rows]))
-            r[rows] = self.f_pts[rows] * (np.einsum("ij,ij->i", u, self.m[rows]) - hp)
-            J[rows, 11 * j:11 * j + 11] = -self.f_pts[rows, None] * Jj
+        n, K = self.n_data, self.K
+        rots = [local_rotation(self.R0s[j], th[j, 5:8]) for j in range(K)]
+        Rs = np.stack([R for R, _ in rots])
+        dRs = np.stack([np.stack(dR) for _, dR in rots])                     # (K, 3, 3, 3)
+        # every part's outline in every view in one call (one superquadric per row), warm-started from the
+        # last evaluation's support values (a lost one, NaN, starts again from the centre's projection)
+        part = np.repeat(np.arange(K), len(self.vi_poly))
+        h, touch, _ = self.P.support(np.tile(self.vi_poly, K), np.tile(self.u_all, (K, 1)), th[part], Rs[part],
+                                     h_start=self.warm)
+        self.warm = h
+        # each boundary point against each part's outline in its view: the union's distance is the least
+        V = len(self.points)
+        pts = np.tile(self.m, (K, 1))
+        outline = np.repeat(np.arange(K), n) * V + np.tile(self.vi_pts, K)     # part j, view i: j V + i
+        u, q, _ = nearest_directions(pts, touch.reshape(K * V, self.k, 2), self.u_poly, group=outline)
+        d = np.einsum("ij,ij->i", u, pts - q).reshape(K, n)
+        owner = np.argmin(np.where(np.isnan(d), np.inf, d), axis=0)
+        at = owner * n + np.arange(n)
+        best_u, best_q = u[at], q[at]
+        hp, _, Jj = self.P.support(self.vi_pts, best_u, th[owner], Rs[owner], dRs[owner],
+                                   h_start=np.einsum("ij,ij->i", best_u, best_q))
+        r = self.f_pts * (np.einsum("ij,ij->i", best_u, self.m) - hp)
+        J = np.zeros((n, 11 * K))
+        J[np.arange(n)[:, None], 11 * owner[:, None] + np.arange(11)] = -self.f_pts[:, None] * Jj
         r = np.clip(np.nan_to_num(r, nan=1e6, posinf=1e6, neginf=-1e6), -1e6, 1e6)
         if self.plane is not None:  # no part below the table: a hinge on each part's gap
             extra_r, extra_J = [], []

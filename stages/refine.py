@@ -434,8 +434,10 @@ class Projector:
     def support(self, vi, u, theta, R, dR=None, h_start=None, iterations=40, camera_jac=False):
         """h (N,), projected touching points (N, 2) and, with dR, the Jacobian (N, 11).
 
-        With ``camera_jac`` also dh / d(small camera rotation) (N, 3)."""
-        a, e, t = theta[0:3], theta[3:5], theta[8:11]
+        theta (11,), R (3, 3) and dR (three (3, 3)) are one superquadric's, or one per row ((N, 11),
+        (N, 3, 3), (N, 3, 3, 3)): several at once. With ``camera_jac`` also dh / d(small camera
+        rotation) (N, 3)."""
+        a, e, t = theta[..., 0:3], theta[..., 3:5], theta[..., 8:11]
         Rcw = self.Rcw[vi]
         A = u[:, 0:1] * Rcw[:, 0] + u[:, 1:2] * Rcw[:, 1]  # Rcw^T (u, 0)
         B = Rcw[:, 2]                                     # Rcw^T z
@@ -451,7 +453,8 @@ class Projector:
         J[:, 0:3] = da
         J[:, 3:5] = de
         for k in range(3):
-            J[:, 5 + k] = np.einsum("ij,ij->i", X @ dR[k].T, n)
+            dX = X @ dR[k].T if R.ndim == 2 else np.einsum("nij,nj->ni", dR[:, k], X)
+            J[:, 5 + k] = np.einsum("ij,ij->i", dX, n)
         J[:, 8:11] = n
         depth = np.maximum(np.einsum("ij,ij->i", B, W), _TINY)
         J /= depth[:, None]  # dh/dtheta = -(dg/dtheta) / (dg/dh)
@@ -462,25 +465,44 @@ class Projector:
         return h, touch, J, Jc
 
 
-def nearest_directions(points, poly, u_poly, hint=None, window=4):
+def nearest_directions(points, poly, u_poly, hint=None, window=4, group=None):
     """For each point, the outline direction that attains its signed distance.
 
-    poly (K, 2) is the outline (convex, counter-clockwise in image x-y), u_poly its
-    vertices' directions. Outside points take the direction from their nearest
+    poly (K, 2) is the outline (convex, counter-clockwise in image x-y), or several outlines
+    (G, K, 2) with ``group`` (P,) saying which one each point is measured against; u_poly
+    their vertices' directions. Outside points take the direction from their nearest
     outline point; inside points the normal of the nearest edge. With ``hint``
     (each point's nearest edge last time) only edges within ``window`` of it are
     searched. Returns (P, 2) unit directions, the (P,) nearest outline points (a
     warm start for h) and the (P,) nearest edge indices.
     """
-    K = len(poly)
-    a = poly
-    e = np.roll(poly, -1, axis=0) - a
-    L2 = np.einsum("ij,ij->i", e, e)
+    a = poly if poly.ndim == 3 else poly[None]                   # (G, K, 2)
+    K = a.shape[1]
+    g = np.zeros(len(points), int) if group is None else np.asarray(group)
+    e = np.roll(a, -1, axis=1) - a
+    L2 = np.einsum("gkj,gkj->gk", e, e)
+    normal = np.stack([e[..., 1], -e[..., 0]], axis=-1)
+    nl = np.linalg.norm(normal, axis=-1)
+    normal = np.where(nl[..., None] > 0, normal / np.maximum(nl, 1e-300)[..., None], u_poly)
     if hint is None:
-        cand = np.broadcast_to(np.arange(K), (len(points), K))
-    else:
-        cand = (hint[:, None] + np.arange(-window, window + 1)[None]) % K
-    ac, ec, Lc = a[cand], e[cand], L2[cand]                       # (P, C, 2)
+        # the edge whose line lies farthest from the point: for a convex outline the point's distance is
+        # the largest of its distances to the edges' lines (inside: exactly that edge; outside: that
+        # distance, over directions, rises to one maximum, so the nearest edge is a neighbour of the
+        # farthest line's); one (P, K) product instead of every point against every edge segment
+        offset = np.einsum("gkj,gkj->gk", a, normal)
+        if len(a) == 1:
+            lines = points @ normal[0].T - offset[0]
+        else:  # each outline's points in one product
+            lines = np.empty((len(points), K))
+            order = np.argsort(g, kind="stable")
+            bounds = np.searchsorted(g[order], np.arange(len(a) + 1))
+            for gi in range(len(a)):
+                rows = order[bounds[gi]:bounds[gi + 1]]
+                lines[rows] = points[rows] @ normal[gi].T - offset[gi]
+        hint, window = lines.argmax(axis=1), min(window, 2)
+    cand = (hint[:, None] + np.arange(-window, window + 1)[None]) % K
+    flat = g[:, None] * K + cand                                  # (P, C) into the outlines' (G K) edges
+    ac, ec, Lc = a.reshape(-1, 2)[flat], e.reshape(-1, 2)[flat], L2.reshape(-1)[flat]   # (P, C, 2)
     rel = points[:, None, :] - ac
     t = np.clip(np.einsum("pcj,pcj->pc", rel, ec) / np.maximum(Lc, 1e-300), 0, 1)
     q = ac + t[..., None] * ec
@@ -491,13 +513,11 @@ def nearest_directions(points, poly, u_poly, hint=None, window=4):
     qn = q[idx, j]
     out = points - qn
     on = np.linalg.norm(out, axis=1)
-    normal = np.column_stack([e[:, 1], -e[:, 0]])
-    nl = np.linalg.norm(normal, axis=1)
-    normal = np.where(nl[:, None] > 0, normal / np.maximum(nl, 1e-300)[:, None], u_poly)
+    nk = normal.reshape(-1, 2)[g * K + k]
     # inside a convex polygon iff the offset from the nearest point is against that edge's
     # outward normal (outside a vertex the offset lies in its normal cone: never against)
-    inside = np.einsum("ij,ij->i", out, normal[k]) < 0
-    u = np.where((inside | (on < 1e-15))[:, None], normal[k], out / np.maximum(on, 1e-300)[:, None])
+    inside = np.einsum("ij,ij->i", out, nk) < 0
+    u = np.where((inside | (on < 1e-15))[:, None], nk, out / np.maximum(on, 1e-300)[:, None])
     return u, qn, k
 
 

@@ -57,14 +57,17 @@ def support_point_local(m, a, e):
 def support_with_grad(m, a, e):
     """Support h(m) of the local superquadric and its derivatives (the refinement's Jacobian).
 
-    m (N, 3) local normals. Returns h (N,), dh/dm = the support point X* (N, 3),
-    dh/da (N, 3), dh/de (N, 2).
+    m (N, 3) local normals; sizes ``a`` (3,) and exponents ``e`` (2,), or one row of each per normal
+    ((N, 3), (N, 2): several superquadrics at once). Returns h (N,), dh/dm = the support point X*
+    (N, 3), dh/da (N, 3), dh/de (N, 2).
     """
-    e1, e2 = e
+    a = np.asarray(a)
+    e = np.asarray(e)
+    e1, e2 = e[..., 0], e[..., 1]
     q1, q2 = 2.0 / (2.0 - e1), 2.0 / (2.0 - e2)
     am = np.maximum(np.abs(m), _TINY)
     sm = np.where(m < 0, -1.0, 1.0)
-    lx, ly, lz = np.log(am[:, 0] * a[0]), np.log(am[:, 1] * a[1]), np.log(am[:, 2] * a[2])
+    lx, ly, lz = np.log(am[:, 0] * a[..., 0]), np.log(am[:, 1] * a[..., 1]), np.log(am[:, 2] * a[..., 2])
     la = np.logaddexp(q2 * lx, q2 * ly) / q2
     Lh = np.logaddexp(q1 * la, q1 * lz) / q1
     tx, ty = np.exp(q2 * (lx - la)), np.exp(q2 * (ly - la))
@@ -76,7 +79,7 @@ def support_with_grad(m, a, e):
     X[:, 1] = h * gy / am[:, 1] * sm[:, 1]
     X[:, 2] = h * gz / am[:, 2] * sm[:, 2]
     da = np.empty_like(m)
-    da[:, 0], da[:, 1], da[:, 2] = h * gx / a[0], h * gy / a[1], h * gz / a[2]
+    da[:, 0], da[:, 1], da[:, 2] = h * gx / a[..., 0], h * gy / a[..., 1], h * gz / a[..., 2]
     de = np.empty((len(m), 2))
     de[:, 0] = h * (s1 * la + s1z * lz - Lh) * q1 / 2.0
     de[:, 1] = h * s1 * (tx * lx + ty * ly - la) * q2 / 2.0
@@ -89,11 +92,22 @@ def outline_directions(k):
     return np.column_stack([np.cos(t), np.sin(t)])
 
 
+def to_local(v, R):
+    """Vectors (N, 3) into the superquadric's frame: R^T v for one rotation (3, 3) or one per row (N, 3, 3)."""
+    return v @ R if R.ndim == 2 else np.einsum("ni,nij->nj", v, R)
+
+
+def to_world(X, R):
+    """Local vectors (N, 3) back to world axes: R X, for one rotation (3, 3) or one per row (N, 3, 3)."""
+    return X @ R.T if R.ndim == 2 else np.einsum("nij,nj->ni", R, X)
+
+
 def touching_points(A, B, d, R, a, e, h_start=None, iterations=40):
     """The planes through the camera centre that support a superquadric, by Newton's method on h.
 
     A plane {p : n . p = 0} with n = A - h B (world axes, the camera at the origin) supports the
-    solid (sizes ``a``, exponents ``e`` < 2, rotation ``R``, centre ``d`` relative to the camera)
+    solid (sizes ``a``, exponents ``e`` < 2, rotation ``R``, centre ``d`` relative to the camera; ``a``,
+    ``e`` and ``R`` may also be one per row, (N, 3), (N, 2), (N, 3, 3): several solids at once)
     where g(h) = n . d + support(R^T n) = 0. ``A`` (N, 3) is Rcw^T (u, 0) for an image direction
     u, ``B`` (N, 3) is Rcw^T z. g is convex in h, so Newton from the centre's projection climbs
     monotonically to the root, and one step from any warm start ``h_start`` (N,) lands on that
@@ -110,9 +124,9 @@ def touching_points(A, B, d, R, a, e, h_start=None, iterations=40):
     with np.errstate(all="ignore"):
         for _ in range(iterations):
             n = A - h[:, None] * B
-            hl, X, _, _ = support_with_grad(n @ R, a, e)
+            hl, X, _, _ = support_with_grad(to_local(n, R), a, e)
             g = np.einsum("ij,ij->i", n, d) + hl
-            gp = -np.einsum("ij,ij->i", B, d + X @ R.T)  # = -depth of the touching point (< 0)
+            gp = -np.einsum("ij,ij->i", B, d + to_world(X, R))  # = -depth of the touching point (< 0)
             step = g / np.minimum(gp, -_TINY)
             bad = ~np.isfinite(step)
             if bad.any():
@@ -122,14 +136,14 @@ def touching_points(A, B, d, R, a, e, h_start=None, iterations=40):
             if np.abs(step).max(initial=0.0) < 1e-12:
                 break
         n = A - h[:, None] * B
-        hl, X, da, de = support_with_grad(n @ R, a, e)
-        W = d + X @ R.T
+        hl, X, da, de = support_with_grad(to_local(n, R), a, e)
+        W = d + to_world(X, R)
         lost = ~(np.einsum("ij,ij->i", B, W) > _TINY)
         if lost.any():  # NaN on purpose from here: no warning for it
             h = np.where(lost, np.nan, h)
             n = A - h[:, None] * B
-            hl, X, da, de = support_with_grad(n @ R, a, e)
-            W = d + X @ R.T
+            hl, X, da, de = support_with_grad(to_local(n, R), a, e)
+            W = d + to_world(X, R)
     return h, n, X, da, de, W
 
 
