@@ -158,11 +158,12 @@ def refine_on_views(x_thesis, masks, views, opt, plane=None, calibration=None, p
         silhouettes = [prepare_view(m, v.camera, v.world_from_camera, v.name, opt.refine) for m, v in zip(masks, views)]
         gate = parts_gate(points, opt.parts)
         # a clearly concave hull: the one superquadric the parts are weighed against is refined from its best
-        # start only (no retries, no second bounded search: on an object one superquadric cannot describe
-        # they spend half the time and gain nothing); it is refined in full only if one part is kept. A hull
-        # just past the gate (segmentation noise on a convex object) is refined in full first, as it will
-        # most likely stay one part
-        one_opt = replace(opt.refine, retries=0, bounded_search=False) if gate.clearly_concave else opt.refine
+        # start only (no retries, no second bounded search, two upright headings on a table, short probes: on
+        # an object one superquadric cannot describe they spend most of the time and gain nothing); it is
+        # refined in full only if one part is kept. A hull just past the gate (segmentation noise on a convex
+        # object) is refined in full first, as it will most likely stay one part
+        one_opt = (replace(opt.refine, retries=0, bounded_search=False, headings=2, probe_evals=10)
+                   if gate.clearly_concave else opt.refine)
         x1, refine_info = refine(x, silhouettes, one_opt, progress=StepProgress(progress, "refine"), plane=plane,
                                  calibration=calibration)
         t["refine"] = time.perf_counter() - t0

@@ -123,6 +123,8 @@ class RefineOptions:
                                          "a part of it, such as a box taken for a diamond) [default: 2 for segmented "
                                          "silhouettes, 1 for given ones].", kind="float", min=0.0, max=1000.0)
     retries: int = option(4, "Refine: further starts refined fully when retrying.",  min=0, max=100)
+    headings: int = option(6, "Refine: on a support plane, the upright starts' turns about its normal (a quarter "
+                           "turn in this many steps, each box-like and round).", min=1, max=24)
     retry_done_px: float | None = option(None, "Refine: a retry whose smoothed residuals miss by at most this "
                                          "(median px, and within the tail test) ends the retrying [default: 0.1 "
                                          "for given silhouettes; 0 for segmented ones: every retry is refined].",
@@ -933,7 +935,7 @@ def _refine(x0, views, opt, camera_sigma, progress, plane, calibration):
     x0 = job.x0
     th_start = np.concatenate([x0[0:3] / job.scale, np.clip(x0[3:5], opt.e_min + 1e-6, opt.e_max - 1e-6), np.zeros(6)])
     r_before = OutlineResiduals(job.proj, views, opt.directions)(th_start, sq.rotation(x0))
-    starts = _start_candidates(x0, opt, job.plane, weak=job.weak if job.shallow is not None else None)
+    starts = _start_candidates(x0, opt, job.plane, opt.headings, weak=job.weak if job.shallow is not None else None)
     found = job.search("trf", starts, progress)
     found, solver, searched_twice = job.bounded_search(found, starts, progress)
     res, label, R0, probes, tried = found
