@@ -114,6 +114,40 @@ def test_a_cut_that_frees_a_stools_four_legs_at_once_is_still_offered():
     assert jumped.get(3, jumps=True) is None and len(jumped.get(5)) == 5   # offered once; 5 itself stays
 
 
+def test_a_pieces_fill_is_its_voxels_over_the_hull_of_their_cubes():
+    """The fill fraction (the cuts' measure) against its definition: the convex hull of every voxel's
+    eight corners, on random unions of boxes with holes, flat pieces and a single line of voxels;
+    and the pieces' labelling inside their bounding box against labelling the whole grid."""
+    from scipy import ndimage
+    from scipy.spatial import ConvexHull
+
+    from stages.parts import _components, _filled_fraction
+
+    corners = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])
+    rng = np.random.default_rng(11)
+    shape = (40, 30, 35)
+    grids = []
+    for _ in range(40):
+        g = np.zeros(shape, bool)
+        for _ in range(rng.integers(1, 4)):
+            lo = rng.integers(0, 25, 3)
+            hi = lo + rng.integers(1, 15, 3)
+            g[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] = True
+        grids.append(g & (rng.random(shape) > 0.03))
+    flat = np.zeros(shape, bool)
+    flat[3:20, 5:9, 7] = True
+    line = np.zeros(shape, bool)
+    line[2:30, 4, 4] = True
+    for g in grids + [flat, line]:
+        idx = np.argwhere(g)
+        want = min(1.0, len(idx) / ConvexHull((idx[:, None, :] + corners[None]).reshape(-1, 3)).volume)
+        assert _filled_fraction(idx) == pytest.approx(want, rel=1e-9)
+        lab, n = ndimage.label(g, structure=np.ones((3, 3, 3)))
+        whole = [p for p in (np.argwhere(lab == k) for k in range(1, n + 1)) if len(p) >= 8]
+        mine = _components(idx, shape, 8)
+        assert len(mine) == len(whole) and all(np.array_equal(a, b) for a, b in zip(mine, whole))
+
+
 def test_an_L_of_voxels_is_cut_into_its_two_boxes():
     occ = np.zeros((30, 8, 30), bool)
     occ[:, :, :8] = True          # the foot

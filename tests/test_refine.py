@@ -93,6 +93,65 @@ def test_nearest_directions_give_signed_distances_to_a_polygon():
     assert np.allclose(sd, [1.0, -0.5, np.sqrt(2), -0.1])
 
 
+def _segments_nearest(pts, poly):
+    """Brute force: each point's nearest point on any edge segment of the closed polygon."""
+    a, e = poly, np.roll(poly, -1, axis=0) - poly
+    t = np.clip(np.einsum("pkj,kj->pk", pts[:, None] - a[None], e) / np.maximum(np.einsum("kj,kj->k", e, e), 1e-300), 0, 1)
+    q = a[None] + t[..., None] * e[None]
+    d = np.linalg.norm(pts[:, None] - q, axis=2)
+    return q[np.arange(len(pts)), d.argmin(axis=1)]
+
+
+def test_nearest_directions_find_the_nearest_edge_of_any_convex_outline():
+    """The search starts at the edge whose line lies farthest from the point (exact for convex
+    outlines): the same nearest points as every point against every edge, inside and out, also with
+    several outlines at once (``group``)."""
+    rng = np.random.default_rng(3)
+    u_poly = directions(48)
+    s = np.linspace(0, 2 * np.pi, 3000, endpoint=False)
+    polys, pts, group = [], [], []
+    for g in range(12):
+        ax, ay, eps, ang = *rng.uniform(0.02, 3, 2), rng.uniform(0.05, 1.9), rng.uniform(0, np.pi)
+        c, sn = np.cos(s), np.sin(s)
+        B = np.column_stack([ax * np.sign(c) * np.abs(c) ** eps, ay * np.sign(sn) * np.abs(sn) ** eps])
+        B = B @ np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]]).T + rng.normal(0, 1, 2)
+        poly = B[np.argmax(B @ u_poly.T, axis=0)]          # a superellipse's touching points: convex
+        p = B.mean(axis=0) + rng.normal(0, 1, (400, 2)) * rng.uniform(0.05, 4)
+        _, q, _ = nearest_directions(p, poly, u_poly)
+        assert np.abs(np.linalg.norm(p - q, axis=1) - np.linalg.norm(p - _segments_nearest(p, poly), axis=1)).max() < 1e-12
+        polys.append(poly), pts.append(p), group.append(np.full(len(p), g))
+    P, G = np.concatenate(pts), np.concatenate(group)
+    order = rng.permutation(len(P))                        # the outlines' points interleaved
+    u, q, _ = nearest_directions(P[order], np.stack(polys), u_poly, group=G[order])
+    back = np.empty_like(q)
+    back[order] = q
+    for g, (poly, p) in enumerate(zip(polys, pts)):
+        assert np.allclose(back[G == g], nearest_directions(p, poly, u_poly)[1], rtol=0, atol=1e-14)
+
+
+def test_the_support_of_several_superquadrics_at_once_is_each_ones():
+    """Projector.support with one superquadric per row (the union's refinement) gives, row by row,
+    what each superquadric's own call gives: values, touching points and Jacobian."""
+    sc, vs, masks, views = _views(hardware_like(4, "superquadric"))
+    x = sc.solid.equivalent_superquadric()
+    P = Projector(views, x[8:11], 50.0)
+    R0 = sq.rotation(x)
+    ths = [np.concatenate([x[0:3] / 50 * f, e, w, c]) for f, e, w, c in
+           ((1.03, [0.6, 0.8], [0.01, -0.02, 0.03], [0.01, 0.02, -0.01]),
+            (0.5, [0.1, 1.4], [0.3, 0.2, -0.1], [-0.2, 0.1, 0.05]))]
+    vi = np.repeat(np.arange(3), 16)
+    u = np.tile(directions(16), (3, 1))
+    one = [P.support(vi, u, th, *local_rotation(R0, th[5:8])) for th in ths]
+    rots = [local_rotation(R0, th[5:8]) for th in ths]
+    k = np.repeat([0, 1], len(vi))
+    R = np.stack([r for r, _ in rots])[k]
+    dR = np.stack([np.stack(d) for _, d in rots])[k]
+    h, touch, J = P.support(np.tile(vi, 2), np.tile(u, (2, 1)), np.stack(ths)[k], R, dR)
+    assert np.allclose(h, np.concatenate([o[0] for o in one]), rtol=1e-12, atol=1e-14)
+    assert np.allclose(touch, np.concatenate([o[1] for o in one]), rtol=1e-12, atol=1e-14)
+    assert np.allclose(J, np.concatenate([o[2] for o in one]), rtol=1e-10, atol=1e-12)
+
+
 def test_crack_points_are_unbiased_for_straight_edges():
     H, W = 200, 300
     yy, xx = np.mgrid[0:H, 0:W]
@@ -273,6 +332,14 @@ def test_the_superquadric_rests_on_the_support_plane():
         V, _ = sq.mesh(r.params, 64)
         assert V[:, 2].min() > -1e-4                       # and does not cross it
     assert evaluate_params(results[0].params, sc.solid, 500_000)["iou"] > 0.98
+    # the upright starts: box-like and round at each of --headings turns, after the fit and its two
+    # axis permutations; every start is probed on a plane
+    info = results[0].refine_info
+    assert info.start_costs and len(info.start_costs) == 3 + 2 * RefineOptions().headings
+    fewer = refine(results[0].thesis_params, [prepare_view(m, v.camera, v.world_from_camera, v.name)
+                                              for m, v in zip(masks, vs.views)],
+                   RefineOptions(headings=2), plane=plane)[1]
+    assert len(fewer.start_costs) == 3 + 2 * 2
 
 
 def test_noisy_masks_do_not_make_the_refinement_retry():
