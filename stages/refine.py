@@ -488,9 +488,10 @@ def nearest_directions(points, poly, u_poly, hint=None, window=4, group=None):
     normal = np.where(nl[..., None] > 0, normal / np.maximum(nl, 1e-300)[..., None], u_poly)
     if hint is None:
         # the edge whose line lies farthest from the point: for a convex outline the point's distance is
-        # the largest of its distances to the edges' lines (inside: exactly that edge; outside: that
-        # distance, over directions, rises to one maximum, so the nearest edge is a neighbour of the
-        # farthest line's); one (P, K) product instead of every point against every edge segment
+        # the largest of its distances to the supporting lines (inside: that edge's line; outside: that
+        # distance rises to one maximum over directions, so the nearest point is on that edge or its end);
+        # two edges either side are searched too, for rounding. One (P, K) product instead of every point
+        # against every edge segment
         offset = np.einsum("gkj,gkj->gk", a, normal)
         if len(a) == 1:
             lines = points @ normal[0].T - offset[0]
