@@ -480,7 +480,7 @@ def nearest_directions(points, poly, u_poly, hint=None, window=4, group=None):
     """
     a = poly if poly.ndim == 3 else poly[None]                   # (G, K, 2)
     K = a.shape[1]
-    g = np.zeros(len(points), int) if group is None else np.asarray(group)
+    g = None if group is None else np.asarray(group)
     e = np.roll(a, -1, axis=1) - a
     L2 = np.einsum("gkj,gkj->gk", e, e)
     normal = np.stack([e[..., 1], -e[..., 0]], axis=-1)
@@ -504,7 +504,7 @@ def nearest_directions(points, poly, u_poly, hint=None, window=4, group=None):
                 lines[rows] = points[rows] @ normal[gi].T - offset[gi]
         hint, window = lines.argmax(axis=1), min(window, 2)
     cand = (hint[:, None] + np.arange(-window, window + 1)[None]) % K
-    flat = g[:, None] * K + cand                                  # (P, C) into the outlines' (G K) edges
+    flat = cand if group is None else g[:, None] * K + cand       # (P, C) into the outlines' (G K) edges
     ac, ec, Lc = a.reshape(-1, 2)[flat], e.reshape(-1, 2)[flat], L2.reshape(-1)[flat]   # (P, C, 2)
     rel = points[:, None, :] - ac
     t = np.clip(np.einsum("pcj,pcj->pc", rel, ec) / np.maximum(Lc, 1e-300), 0, 1)
@@ -516,7 +516,7 @@ def nearest_directions(points, poly, u_poly, hint=None, window=4, group=None):
     qn = q[idx, j]
     out = points - qn
     on = np.linalg.norm(out, axis=1)
-    nk = normal.reshape(-1, 2)[g * K + k]
+    nk = normal.reshape(-1, 2)[k if group is None else g * K + k]
     # inside a convex polygon iff the offset from the nearest point is against that edge's
     # outward normal (outside a vertex the offset lies in its normal cone: never against)
     inside = np.einsum("ij,ij->i", out, nk) < 0
