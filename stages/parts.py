@@ -77,6 +77,9 @@ class PartsOptions:
     gain_abs: float = option(0.01, "Parts: ... and by at least this much.", min=0.0, max=1.0, prefixed=True)
     evaluations: int = option(60, "Parts: evaluations of the joint refinement of each candidate.", min=1,
                               max=10_000, prefixed=True)
+    restart_evals: int = option(20, "Parts: ... spent in solves of at most this many, each started afresh where the "
+                                "last ended, while they lower the cost (0: one solve).", min=0, max=10_000,
+                                prefixed=True)
 
     def count(self):
         """The forced number of parts, or None for auto."""
@@ -273,18 +276,24 @@ def _best_cut(idx, shape, min_voxels):
     two sides' convex hulls unfilled; returns the pieces it makes, or None."""
     c = idx.mean(axis=0)
     _, vecs = np.linalg.eigh(np.cov((idx - c).T))
-    best = None
-    for axis in np.vstack([vecs.T, np.eye(3)]):  # its principal axes, and the grid's (an L's are diagonal)
+    best, seen = None, set()
+    for a, axis in enumerate(np.vstack([vecs.T, np.eye(3)])):  # its principal axes, and the grid's (an L's are diagonal)
         s = (idx - c) @ axis
         for q in np.linspace(0.12, 0.88, 9):
             cut = np.quantile(s, q)
-            sides = [idx[s <= cut], idx[s > cut]]
-            if min(len(a) for a in sides) < min_voxels:
-                continue
-            pieces = [p for side in sides for p in _components(side, shape, min_voxels)]
-            missing = sum(len(p) * (1.0 / _filled_fraction(p) - 1.0) for p in pieces)
-            if best is None or missing < best[0]:
-                best = (missing, pieces)
+            # the layer of voxels at the quantile goes to either side: which side it joins must not
+            # hang on the axis's sign (eigh's is arbitrary), or a stool's seat is cut off cleanly
+            # on one machine and with stubs of its legs on another
+            for below in (s < cut, s <= cut):
+                n_below = int(below.sum())
+                if (a, n_below) in seen or min(n_below, len(s) - n_below) < min_voxels:
+                    continue
+                seen.add((a, n_below))
+                sides = [idx[below], idx[~below]]
+                pieces = [p for side in sides for p in _components(side, shape, min_voxels)]
+                missing = sum(len(p) * (1.0 / _filled_fraction(p) - 1.0) for p in pieces)
+                if best is None or missing < best[0]:
+                    best = (missing, pieces)
     return None if best is None else best[1]
 
 
@@ -461,8 +470,39 @@ class UnionResiduals:
 
 def refine_union(X0, silhouettes, options=None, refine_options=None, plane=None):
     """Refine the (K, 11) parts ``X0`` jointly against ``silhouettes`` (refine.ViewSilhouette
-    list). Returns ((K, 11) parts, info)."""
+    list). Returns ((K, 11) parts, info).
+
+    The ``evaluations`` are spent in solves of at most ``restart_evals`` each, every one started
+    afresh from where the last ended (the parts' rotations re-based, a new trust region), until
+    one no longer lowers the robust cost by a thousandth: the outline of a union is a minimum over
+    parts and over each part's outline edges, and one long solve on it stalled with its trust region
+    shrunk (an L on a table: union IoU 0.81 after 60 evaluations in one solve, 0.99 in three of 20)."""
     opt = options or PartsOptions()
+    X = np.atleast_2d(np.asarray(X0, float))
+    chunk = opt.restart_evals or opt.evaluations
+    used, first, info = 0, None, None
+    while used < opt.evaluations:
+        X_new, info = _union_solve(X, silhouettes, min(chunk, opt.evaluations - used), refine_options, plane)
+        used += info["evaluations"]
+        first = first or info
+        if not np.all(np.isfinite(X_new)):
+            break
+        improved = info["robust_cost"] < (1.0 - 1e-3) * info["robust_cost_before"]
+        X = X_new
+        if not improved:
+            break
+    return X, {**info, "rms_before_px": first["rms_before_px"], "evaluations": used}
+
+
+def _robust_cost(r, loss, f_scale):
+    """least_squares' cost of the residuals ``r`` under ``loss`` (its string "linear" or a rho callable)."""
+    if loss == "linear":
+        return float(0.5 * np.sum(r ** 2))
+    return float(0.5 * f_scale ** 2 * np.sum(loss((r / f_scale) ** 2)[0]))
+
+
+def _union_solve(X0, silhouettes, evaluations, refine_options=None, plane=None):
+    """One least-squares solve of ``refine_union`` from the (K, 11) parts ``X0``, at most ``evaluations``."""
     X0 = np.atleast_2d(np.asarray(X0, float))
     K = len(X0)
     lo_all = np.array([x[8:11] - np.abs(sq.rotation(x)) @ x[:3] for x in X0]).min(axis=0)
@@ -484,7 +524,8 @@ def refine_union(X0, silhouettes, options=None, refine_options=None, plane=None)
         warnings.simplefilter("ignore", RuntimeWarning)
         r0 = model(th0)
         sol = least_squares(lambda t: model(t), th0, jac=lambda t: model(t, jac=True)[1], bounds=(lo, hi),
-                            loss=loss, f_scale=f_scale, max_nfev=opt.evaluations)  # x_scale="jac" stalled (xtol) on sharp parts
+                            loss=loss, f_scale=f_scale, max_nfev=evaluations)  # x_scale="jac" stalled (xtol) on sharp parts
+        cost0 = _robust_cost(r0, loss, f_scale)
     th = sol.x.reshape(K, 11)
     X = []
     for j in range(K):
@@ -493,7 +534,7 @@ def refine_union(X0, silhouettes, options=None, refine_options=None, plane=None)
     res = sol.fun[:model.n_data]
     info = {"rms_before_px": float(np.sqrt(np.mean(r0[:model.n_data] ** 2))),
             "rms_after_px": float(np.sqrt(np.mean(res ** 2))), "evaluations": int(sol.nfev),
-            "robust_cost": float(sol.cost), "boundary_points": int(model.n_data)}
+            "robust_cost": float(sol.cost), "robust_cost_before": cost0, "boundary_points": int(model.n_data)}
     return np.array(X), info
 
 
