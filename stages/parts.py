@@ -77,9 +77,10 @@ class PartsOptions:
     gain_abs: float = option(0.01, "Parts: ... and by at least this much.", min=0.0, max=1.0, prefixed=True)
     evaluations: int = option(60, "Parts: evaluations of the joint refinement of each candidate.", min=1,
                               max=10_000, prefixed=True)
-    restart_evals: int = option(20, "Parts: ... spent in solves of at most this many, each started afresh where the "
-                                "last ended, while they lower the cost (0: one solve).", min=0, max=10_000,
-                                prefixed=True)
+    polish_evals: int = option(60, "Parts: evaluations refining the chosen parts further (0: none) ...", min=0,
+                               max=10_000, prefixed=True)
+    restart_evals: int = option(20, "Parts: ... in solves of at most this many, each started afresh where the last "
+                                "ended, while they lower the cost.", min=1, max=10_000, prefixed=True)
 
     def count(self):
         """The forced number of parts, or None for auto."""
@@ -468,28 +469,28 @@ class UnionResiduals:
         return (r, J) if jac else r
 
 
-def refine_union(X0, silhouettes, options=None, refine_options=None, plane=None):
+def refine_union(X0, silhouettes, options=None, refine_options=None, plane=None, evaluations=None, restart=0):
     """Refine the (K, 11) parts ``X0`` jointly against ``silhouettes`` (refine.ViewSilhouette
     list). Returns ((K, 11) parts, info).
 
-    The ``evaluations`` are spent in solves of at most ``restart_evals`` each, every one started
-    afresh from where the last ended (the parts' rotations re-based, a new trust region), until
-    one no longer lowers the robust cost by a thousandth: the outline of a union is a minimum over
-    parts and over each part's outline edges, and one long solve on it stalled with its trust region
-    shrunk (an L on a table: union IoU 0.81 after 60 evaluations in one solve, 0.99 in three of 20)."""
+    ``evaluations`` (default: the options') in one solve, or with ``restart`` in solves of at most
+    that many, each started afresh where the last ended (the parts' rotations re-based, a new trust
+    region) until one no longer lowers the robust cost by a thousandth: the outline of a union is a
+    minimum over parts and over each part's outline edges, and a long solve on it stalls with its
+    trust region shrunk (an L on a table: union IoU 0.81 after 60 evaluations, then 0.99 after three
+    restarted solves of 20)."""
     opt = options or PartsOptions()
-    X = np.atleast_2d(np.asarray(X0, float))
-    chunk = opt.restart_evals or opt.evaluations
+    total = int(evaluations or opt.evaluations)
+    X, chunk = np.atleast_2d(np.asarray(X0, float)), int(restart or total)
     used, first, info = 0, None, None
-    while used < opt.evaluations:
-        X_new, info = _union_solve(X, silhouettes, min(chunk, opt.evaluations - used), refine_options, plane)
+    while used < total:
+        X_new, info = _union_solve(X, silhouettes, min(chunk, total - used), refine_options, plane)
         used += info["evaluations"]
         first = first or info
         if not np.all(np.isfinite(X_new)):
             break
-        improved = info["robust_cost"] < (1.0 - 1e-3) * info["robust_cost_before"]
         X = X_new
-        if not improved:
+        if info["robust_cost"] >= (1.0 - 1e-3) * info["robust_cost_before"]:
             break
     return X, {**info, "rms_before_px": first["rms_before_px"], "evaluations": used}
 
@@ -643,6 +644,21 @@ def rule_step(best, cand, opt, forced, misses, fewer_slack=0.0):
     return best, misses + 1
 
 
+def _polish(best, masks, views, silhouettes, opt, refine_options, plane, info):
+    """The chosen (parts, disagreement, BIC) refined further in restarted solves (``refine_union``'s
+    ``restart``), kept when the silhouettes agree with it at least as well (within a quarter of the
+    absolute margin, the pruning's tolerance); ``info["polish"]`` says what it did. Several parts only:
+    one part is the one-part refinement's answer."""
+    X = best[0]
+    if len(X) < 2 or opt.polish_evals <= 0:
+        return best
+    Xp, rinfo = refine_union(X, silhouettes, opt, refine_options, plane, opt.polish_evals, opt.restart_evals)
+    ep = disagreement(Xp, masks, views) if np.all(np.isfinite(Xp)) else math.inf
+    kept = ep <= best[1] + 0.25 * opt.gain_abs
+    info["polish"] = {"disagreement": ep, "kept": bool(kept), "refine": rinfo}
+    return (Xp, ep, bic(outline_residuals(Xp, silhouettes), 11 * len(Xp))) if kept else best
+
+
 def _selection_rule(opt, forced):
     if forced:
         return f"forced: --parts {forced}"
@@ -727,6 +743,7 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
     if forced and len(best[0]) != forced:
         raise ShapesilError(f"--parts {forced}: found no start of {forced} parts in the visual hull "
                             f"(tried up to {max((t['parts'] for t in tried), default=1)})")
+    best = _polish(best, masks, views, silhouettes, opt, refine_options, plane, info)
     n = len(best[0])
     info.update(chosen=n, tried=tried, voxel_size=hull.size, time_s=time.perf_counter() - t0,
                 reason="forced" if forced else ("one superquadric explains the silhouettes as well" if n == 1

@@ -253,13 +253,29 @@ def test_a_folder_another_command_wrote_is_not_this_commands_to_overwrite(rec):
     assert tree(rec) == before
 
 
+def _same_numbers(a, b, rel=1e-12):
+    """Two parsed JSON documents equal, floats to ``rel`` (the last bits of a pose's sines differ between
+    CPUs' SIMD paths: an AVX-512 machine wrote -0.2588190451025208 for -0.25881904510252074)."""
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_same_numbers(a[k], b[k], rel) for k in a)
+    if isinstance(a, list):
+        return isinstance(b, list) and len(a) == len(b) and all(_same_numbers(x, y, rel) for x, y in zip(a, b))
+    if isinstance(a, float) or isinstance(b, float):
+        return isinstance(a, (int, float)) and isinstance(b, (int, float)) and abs(a - b) <= rel * max(1.0, abs(a))
+    return a == b
+
+
 def test_make_sample_data_rerenders_the_shipped_samples(tmp_path):
+    box = tmp_path / "sample_data" / "box"
     shutil.copytree(PROJECT / "sample_data", tmp_path / "sample_data")
-    before = tree(tmp_path / "sample_data" / "box")
-    r = run("-q", "simulate", tmp_path / "sample_data" / "box.scene.json", "-o", tmp_path / "sample_data" / "box",
-            "--overwrite")
+    before, views = tree(box), json.loads((box / "views.json").read_text())
+    r = run("-q", "simulate", tmp_path / "sample_data" / "box.scene.json", "-o", box, "--overwrite")
     assert r.exit_code == 0, r.output
-    assert tree(tmp_path / "sample_data" / "box") == before  # the same render, the same manifest
+    after = tree(box)
+    # the same render (the images byte for byte) and the same manifest; the poses to the last bits
+    assert {k: v for k, v in after.items() if k != "views.json"} == {k: v for k, v in before.items()
+                                                                     if k != "views.json"}
+    assert after.keys() == before.keys() and _same_numbers(json.loads((box / "views.json").read_text()), views)
 
 
 def test_after_make_demo_the_first_help_example_is_not_a_dead_end(cap, tmp_path, monkeypatch):
