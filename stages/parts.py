@@ -277,24 +277,23 @@ def _best_cut(idx, shape, min_voxels):
     two sides' convex hulls unfilled; returns the pieces it makes, or None."""
     c = idx.mean(axis=0)
     _, vecs = np.linalg.eigh(np.cov((idx - c).T))
-    best, seen = None, set()
-    for a, axis in enumerate(np.vstack([vecs.T, np.eye(3)])):  # its principal axes, and the grid's (an L's are diagonal)
-        s = (idx - c) @ axis
+    # eigh's signs and last bits are arbitrary (they differed between machines' SIMD paths): each
+    # principal axis is turned against its largest component and the projections are rounded, so
+    # an axis along the grid sees flat layers and complements the grid's own (the layer at a cut's
+    # quantile joins the lower side: a stool's seat comes off cleanly one way, with stubs the other)
+    vecs = vecs * -np.sign(vecs[np.argmax(np.abs(vecs), axis=0), np.arange(3)])
+    best = None
+    for axis in np.vstack([vecs.T, np.eye(3)]):  # its principal axes, and the grid's (an L's are diagonal)
+        s = np.round((idx - c) @ axis, 9)
         for q in np.linspace(0.12, 0.88, 9):
             cut = np.quantile(s, q)
-            # the layer of voxels at the quantile goes to either side: which side it joins must not
-            # hang on the axis's sign (eigh's is arbitrary), or a stool's seat is cut off cleanly
-            # on one machine and with stubs of its legs on another
-            for below in (s < cut, s <= cut):
-                n_below = int(below.sum())
-                if (a, n_below) in seen or min(n_below, len(s) - n_below) < min_voxels:
-                    continue
-                seen.add((a, n_below))
-                sides = [idx[below], idx[~below]]
-                pieces = [p for side in sides for p in _components(side, shape, min_voxels)]
-                missing = sum(len(p) * (1.0 / _filled_fraction(p) - 1.0) for p in pieces)
-                if best is None or missing < best[0]:
-                    best = (missing, pieces)
+            sides = [idx[s <= cut], idx[s > cut]]
+            if min(len(a) for a in sides) < min_voxels:
+                continue
+            pieces = [p for side in sides for p in _components(side, shape, min_voxels)]
+            missing = sum(len(p) * (1.0 / _filled_fraction(p) - 1.0) for p in pieces)
+            if best is None or missing < best[0]:
+                best = (missing, pieces)
     return None if best is None else best[1]
 
 
@@ -482,17 +481,18 @@ def refine_union(X0, silhouettes, options=None, refine_options=None, plane=None,
     opt = options or PartsOptions()
     total = int(evaluations or opt.evaluations)
     X, chunk = np.atleast_2d(np.asarray(X0, float)), int(restart or total)
-    used, first, info = 0, None, None
+    used, first, info, solves = 0, None, None, 0
     while used < total:
         X_new, info = _union_solve(X, silhouettes, min(chunk, total - used), refine_options, plane)
-        used += info["evaluations"]
+        used, solves = used + info["evaluations"], solves + 1
         first = first or info
         if not np.all(np.isfinite(X_new)):
             break
         X = X_new
         if info["robust_cost"] >= (1.0 - 1e-3) * info["robust_cost_before"]:
             break
-    return X, {**info, "rms_before_px": first["rms_before_px"], "evaluations": used}
+    return X, {**info, "rms_before_px": first["rms_before_px"], "robust_cost_before": first["robust_cost_before"],
+               "evaluations": used, "solves": solves}
 
 
 def _robust_cost(r, loss, f_scale):

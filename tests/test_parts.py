@@ -112,6 +112,12 @@ def test_a_cut_that_frees_a_stools_four_legs_at_once_is_still_offered():
     five = jumped.get(2, jumps=True)
     assert len(five) == 5 and sorted(len(p) for p in five)[:4] == [6 * 6 * 26] * 4
     assert jumped.get(3, jumps=True) is None and len(jumped.get(5)) == 5   # offered once; 5 itself stays
+    # upside down, on its side, mirrored: the seat comes off cleanly whatever the signs of the principal axes
+    # (eigh's are arbitrary: on an AVX-512 machine the layer at the cut's quantile went to the legs, 6 pieces)
+    for turned in (occ[:, :, ::-1], occ.transpose(2, 0, 1), occ[::-1, :, ::-1]):
+        pieces = hull_pieces(VoxelHull(np.ascontiguousarray(turned), np.zeros(3), 1.0), 6, 0.95)
+        assert {len(p) for p in pieces if p is not None} == {1, 5}
+        assert sorted(len(p) for p in pieces[4]) == [6 * 6 * 26] * 4 + [40 * 40 * 4]
 
 
 def test_a_pieces_fill_is_its_voxels_over_the_hull_of_their_cubes():
@@ -188,7 +194,9 @@ def test_auto_finds_the_parts_of_objects_one_superquadric_cannot_describe(name, 
 @pytest.mark.slow
 def test_an_L_lying_on_the_table_is_fitted_to_the_views_then_kept_above_the_table():
     """The table's hinge, 40 times stiffer, held the union in its start: union IoU 0.717 (2 parts); soft, 0.983
-    (3 parts, the lowest 0.2-0.4 mm into the table): measured, exact silhouettes."""
+    (3 parts, the lowest 0.2-0.4 mm into the table): measured, exact silhouettes. On an AVX-512 machine the
+    same code ended its one solve of the chosen union stalled at 0.881 (a bar 5 mm too tall and 2.5 mm into the
+    table); polished in restarted solves, 0.992 (2 parts, every size within 0.5 mm)."""
     from stages.refine import plane_gap
 
     s, t, w = 0.15, 0.04, 0.06
@@ -199,7 +207,9 @@ def test_an_L_lying_on_the_table_is_fitted_to_the_views_then_kept_above_the_tabl
     res = reconstruct_viewset(vs, ReconstructOptions(support_plane=(0.0, 0.0, 1.0, 0.0)), masks=masks)
     lo, hi = res.points.min(axis=0) - 0.02, res.points.max(axis=0) + 0.02
     assert len(res.parts) in (2, 3)
-    assert union_iou(res.parts, sc.solid, lo, hi) > 0.97
+    assert union_iou(res.parts, sc.solid, lo, hi) > 0.985
+    polish = res.parts_info["polish"]
+    assert polish["kept"] and polish["refine"]["robust_cost"] < polish["refine"]["robust_cost_before"]
     for x in res.parts:   # no part a millimetre into the table
         gap = plane_gap(np.r_[x[:5], 0, 0, 0, x[8:11]], sq.rotation(x), np.zeros((3, 3, 3)), np.array([0, 0, 1.0, 0]))
         assert gap[0] > -0.001
