@@ -133,7 +133,7 @@ from seed_lists import each, parse_seeds  # noqa: E402  (bench/, beside this scr
 CELLS = 1_000_000
 CONFIDENT = 0.5        # "confident": the confidence at or above this ...
 WRONG_BELOW = 0.85     # ... and the union IoU below this
-SEED_SETS = {"tuning": ps.TUNING_SEEDS, "held-out": ps.HELD_OUT_SEEDS}
+SEED_SETS = {"tuning": ps.TUNING_SEEDS, "held-out": ps.HELD_OUT_SEEDS, "first-held-out": ps.FIRST_HELD_OUT_SEEDS}
 
 
 # --- scoring -----------------------------------------------------------------------------------
@@ -517,7 +517,8 @@ def _call_pair(fn, a):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", default="tuning", help="tuning (0-15), held-out (300-347), or a list such as 300-303,310")
+    ap.add_argument("--seeds", default="tuning", help="tuning (0-15), held-out (350-397), first-held-out (300-347, since looked at), or a list "
+                    "such as 350-353,360")
     ap.add_argument("--limit", type=int, default=None, help="only the first N seeds of the set")
     ap.add_argument("--conditions", type=parse_conditions, default=parse_conditions("all"),
                     help="comma-separated: any of ideal, realistic, 3, 5, table, air (an axis left out: all of it)")

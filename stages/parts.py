@@ -369,10 +369,18 @@ def hull_pieces(hull, max_parts, split_convexity):
 
 def moment_superquadric(points):
     """The superquadric (11,) of a solid piece's second moments: its principal axes, the
-    half-extents of the box with those moments, exponents 0.5."""
+    half-extents of the box with those moments, exponents 0.5.
+
+    Its z axis is the principal axis set apart from the other two (in the ratio of their moments):
+    the longest of a rod, the thinnest of a disc. A superquadric is round about its z axis only
+    (e2 = 1), so a stool's seat started with z across it could not become a disc: it ended a lens
+    (union IoU 0.67 on tuning seed 15, five views; with the seat swapped for the truth, 0.93)."""
     P = np.asarray(points, float)
     c = P.mean(axis=0)
     vals, vecs = np.linalg.eigh(np.cov((P - c).T))
+    lv = np.log(np.maximum(vals, 1e-300))
+    if lv[1] - lv[0] > lv[2] - lv[1]:   # a disc: the thinnest axis is the odd one out
+        vals, vecs = vals[[1, 2, 0]], vecs[:, [1, 2, 0]]
     if np.linalg.det(vecs) < 0:
         vecs[:, 0] = -vecs[:, 0]
     a = np.sqrt(np.maximum(3.0 * vals, 1e-12))

@@ -215,6 +215,43 @@ def test_an_L_lying_on_the_table_is_fitted_to_the_views_then_kept_above_the_tabl
         assert gap[0] > -0.001
 
 
+# --- the multi-part suite on seeds nobody tuned on ------------------------------------------------
+# Seeds 900-907 (one of each family: FAMILIES[seed % 8]), three views, on the table, each scene in both
+# conditions (ideal: exact silhouettes and poses; realistic: clutter, segment auto, cameras off by
+# 0.2 deg / 0.2 %). bench/bench_parts.py runs the whole held-out set; these are apart from it.
+SUITE_TEST_SEEDS = tuple(range(900, 908))
+
+
+@pytest.fixture(scope="module")
+def suite_rows():
+    from stages.sim import parts_suite as ps
+
+    rows = []
+    for seed in SUITE_TEST_SEEDS:
+        for condition in ps.CONDITIONS:
+            cap = ps.parts_capture(seed, condition, views=3, placement="table")
+            res = reconstruct_viewset(cap.views, ReconstructOptions(support_plane=cap.support_plane), masks=cap.masks)
+            lo = np.minimum(res.points.min(axis=0), cap.scene.solid.mesh(24)[0].min(axis=0)) - 0.02
+            hi = np.maximum(res.points.max(axis=0), cap.scene.solid.mesh(24)[0].max(axis=0)) + 0.02
+            rows.append({"seed": seed, "family": cap.doc["suite"]["family"], "condition": condition,
+                         "iou": union_iou(res.parts, cap.scene.solid, lo, hi), "parts": len(res.parts),
+                         "true": cap.doc["suite"]["parts"], "confidence": res.quality["confidence"]})
+            print(f"\n{condition} {seed} {rows[-1]['family']}: {rows[-1]['parts']} of {rows[-1]['true']} parts, "
+                  f"union IoU {rows[-1]['iou']:.3f}, confidence {rows[-1]['confidence']:.2f}")
+    return rows
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("condition, mean_above, min_above", [("ideal", IDEAL_MEAN, IDEAL_MIN),
+                                                               ("realistic", REAL_MEAN, REAL_MIN)])
+def test_the_multi_part_suite_on_seeds_nobody_tuned_on(suite_rows, condition, mean_above, min_above):
+    rows = [r for r in suite_rows if r["condition"] == condition]
+    ious = [r["iou"] for r in rows]
+    assert np.mean(ious) > mean_above and min(ious) > min_above, rows
+    assert not [r for r in rows if r["confidence"] >= 0.5 and r["iou"] < 0.85], rows   # no confident wrong answer
+    assert sum(r["parts"] > 1 for r in rows) >= len(rows) - 1   # not one of them is one superquadric (at most one)
+
+
 @pytest.mark.slow
 def test_forced_counts_and_the_file(tmp_path):
     sc = scene_from_dict(centred_orthogonal(balls(), 0.5, camera=CAMERA))

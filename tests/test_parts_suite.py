@@ -37,6 +37,7 @@ def small(doc, width=320, height=240):
 def test_every_named_family_is_there():
     assert set(ps.FAMILIES) == set(EXPECTED)
     assert not set(ps.TUNING_SEEDS) & set(ps.HELD_OUT_SEEDS)
+    assert not set(ps.FIRST_HELD_OUT_SEEDS) & set(ps.HELD_OUT_SEEDS)   # a spent held-out set is never reused
 
 
 @pytest.mark.parametrize("family", ps.FAMILIES)

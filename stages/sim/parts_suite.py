@@ -33,7 +33,9 @@ and every camera pose off by 0.2 deg / 0.2 % (``realistic_suite.realistic_captur
 and its ``pose_error``). The truth is the union solid.
 
 Seeds: :data:`TUNING_SEEDS` may be looked at while tuning the multi-part method;
-:data:`HELD_OUT_SEEDS` are for the published figures only (bench/parts_seeds.md).
+:data:`HELD_OUT_SEEDS` are for the published figures only (bench/parts_seeds.md);
+:data:`FIRST_HELD_OUT_SEEDS` gave the figures of 2026-12-20 and were looked at after
+them, so they are tuning seeds now.
 """
 
 from __future__ import annotations
@@ -54,7 +56,8 @@ PLACEMENTS = ("table", "air")
 CONDITIONS = ("ideal", "realistic")
 VIEW_COUNTS = (3, 5)
 TUNING_SEEDS = tuple(range(0, 16))
-HELD_OUT_SEEDS = tuple(range(300, 348))
+HELD_OUT_SEEDS = tuple(range(350, 398))
+FIRST_HELD_OUT_SEEDS = tuple(range(300, 348))
 SIZE_RANGE_M = (0.08, 0.30)          # the object's largest dimension
 TABLE_PLANE = (0.0, 0.0, 1.0, 0.0)   # the table z = 0, object above it
 SEED_BASE = 70_000                   # this suite's random streams, apart from the realistic suite's
