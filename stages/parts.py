@@ -324,8 +324,12 @@ def iter_hull_pieces(hull, max_parts, split_convexity):
         if cut is None:
             return
         pieces.sort(key=len, reverse=True)
-        if len(pieces) <= max_parts:
-            yield len(pieces), list(pieces)
+        if len(pieces) > max_parts:
+            # one cut freed more pieces than parts allowed (a stool's legs under its seat, seen from three
+            # views: four legs and two phantom ones): the largest, and no further cuts
+            yield max_parts, pieces[:max_parts]
+            return
+        yield len(pieces), list(pieces)
 
 
 class HullPartitions:
