@@ -68,6 +68,9 @@ class PartsOptions:
     max_parts: int = option(6, "Parts: the most parts --parts auto may choose.", flag="--max-parts", min=1, max=12)
     concavity: float = option(0.04, "Parts: the carved cloud is tried as several parts when its points lie deeper "
                               "than this fraction of its size inside its convex hull.", min=0.0, max=1.0, prefixed=True)
+    misfit: float = option(0.04, "Parts: ... or when one superquadric's projections disagree with the silhouettes "
+                           "(1 - IoU, mean over views) by more than this (a mug's handle: the views' hull fills the "
+                           "corners beside it and looks convex).", min=0.0, max=1.0, prefixed=True)
     voxels: int = option(48, "Parts: voxels along the longest side of the visual hull that is cut into parts.",
                          min=12, max=256, prefixed=True)
     split_convexity: float = option(0.95, "Parts: a piece of the hull filling at least this fraction of its convex "
@@ -554,11 +557,26 @@ def _union_solve(X0, silhouettes, evaluations, refine_options=None, plane=None):
 # --- 4. model selection -----------------------------------------------------------------------------
 
 def union_view_iou(X, mask, camera, world_from_camera, k=256):
-    """IoU between the projection of the union of parts ``X`` (K, 11) and a silhouette mask."""
+    """IoU between the projection of the union of parts ``X`` (K, 11) and a silhouette mask.
+
+    Counted inside the box around both (whole pixels, so the same count as on the whole image: the
+    object is a small part of a 1280x960 view, and the model selection asks this of every candidate)."""
     polys = [outline_polygon(x, camera, world_from_camera, k) for x in np.atleast_2d(X)]
-    proj = fill_polygons(polys, camera.width, camera.height)
-    inter = np.count_nonzero(proj & mask)
-    union = np.count_nonzero(proj | mask)
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    pts = np.concatenate([p[np.isfinite(p).all(axis=1)] for p in polys] + [np.zeros((0, 2))])
+    lo = [camera.width, camera.height] if len(rows) == 0 else [cols[0], rows[0]]
+    hi = [-1, -1] if len(rows) == 0 else [cols[-1], rows[-1]]
+    if len(pts):
+        lo = np.minimum(lo, np.floor(pts.min(axis=0)) - 1)
+        hi = np.maximum(hi, np.ceil(pts.max(axis=0)) + 1)
+    x0, y0 = int(max(lo[0], 0)), int(max(lo[1], 0))
+    x1, y1 = int(min(hi[0], camera.width - 1)) + 1, int(min(hi[1], camera.height - 1)) + 1
+    if x1 <= x0 or y1 <= y0:
+        return 0.0
+    proj = fill_polygons([p - [x0, y0] for p in polys], x1 - x0, y1 - y0)
+    crop = mask[y0:y1, x0:x1]
+    inter = np.count_nonzero(proj & crop)
+    union = np.count_nonzero(proj | crop)
     return inter / union if union else 0.0
 
 
@@ -722,15 +740,19 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
         info.update(chosen=1, reason="forced")
         return PartsDecision(one, info)
     info["concavity"] = conc = hull_concavity(points) if concavity is None else float(concavity)
+    e1 = None
     if forced is None and conc < opt.concavity:
-        info.update(chosen=1, reason=f"the carved hull is convex (concavity {conc:.3f} < {opt.concavity:g})",
-                    time_s=time.perf_counter() - t0)
-        return PartsDecision(one, info)
+        info["one_part_disagreement"] = e1 = disagreement(one, masks, views)
+        if e1 <= opt.misfit:
+            info.update(chosen=1, reason=f"the carved hull is convex (concavity {conc:.3f} < {opt.concavity:g}) and "
+                                         f"one superquadric meets the views (disagreement {e1:.3f} <= {opt.misfit:g})",
+                        time_s=time.perf_counter() - t0)
+            return PartsDecision(one, info)
     hull = visual_hull(masks, views, points, opt.voxels, plane)
     max_k = forced or opt.max_parts
     # forced: every piece may be cut (a fill fraction is never above 1.01); auto: only the least convex
     partitions = HullPartitions(hull, max_k, 1.01 if forced else opt.split_convexity)
-    e1 = disagreement(one, masks, views)
+    e1 = disagreement(one, masks, views) if e1 is None else e1
     best = (one, e1, bic(outline_residuals(one, silhouettes), 11))
     tried = [{"parts": 1, "disagreement": e1, "bic": best[2]}]
     last, misses = one, 0

@@ -220,6 +220,7 @@ def test_an_L_lying_on_the_table_is_fitted_to_the_views_then_kept_above_the_tabl
 # conditions (ideal: exact silhouettes and poses; realistic: clutter, segment auto, cameras off by
 # 0.2 deg / 0.2 %). bench/bench_parts.py runs the whole held-out set; these are apart from it.
 SUITE_TEST_SEEDS = tuple(range(900, 908))
+IDEAL_MEAN, IDEAL_MIN, REAL_MEAN, REAL_MIN = 0.0, 0.0, 0.0, 0.0   # TO SET from the measurement
 
 
 @pytest.fixture(scope="module")
