@@ -540,7 +540,7 @@ def _union_solve(X0, silhouettes, evaluations, refine_options=None, plane=None):
         warnings.simplefilter("ignore", RuntimeWarning)
         r0 = model(th0)
         sol = least_squares(lambda t: model(t), th0, jac=lambda t: model(t, jac=True)[1], bounds=(lo, hi),
-                            loss=loss, f_scale=f_scale, max_nfev=evaluations)  # x_scale="jac" stalled (xtol) on sharp parts
+                            loss=loss, f_scale=f_scale, max_nfev=evaluations)  # x_scale="jac" stalled on sharp parts
         cost0 = _robust_cost(r0, loss, f_scale)
     th = sol.x.reshape(K, 11)
     X = []
@@ -740,8 +740,8 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
         info.update(chosen=1, reason="forced")
         return PartsDecision(one, info)
     info["concavity"] = conc = hull_concavity(points) if concavity is None else float(concavity)
-    e1 = None
-    if forced is None and conc < opt.concavity:
+    e1, e1_opened = None, forced is None and conc < opt.concavity
+    if e1_opened:
         info["one_part_disagreement"] = e1 = disagreement(one, masks, views)
         if e1 <= opt.misfit:
             info.update(chosen=1, reason=f"the carved hull is convex (concavity {conc:.3f} < {opt.concavity:g}) and "
@@ -759,7 +759,10 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
     for k in range(2, max_k + 1):
         if misses >= 2:  # two numbers of parts in a row that did not help: more will not either
             break
-        starts = [("cut", partitions.get(k, jumps=not forced)), ("grow", grow_start(last, hull))]
+        # a convex hull opened by the misfit: parts only where the hull is unexplained (a voxelised
+        # ellipsoid fills under split_convexity of its hull, and its cut absorbed a segmentation error)
+        starts = ([] if e1_opened else [("cut", partitions.get(k, jumps=not forced))])
+        starts.append(("grow", grow_start(last, hull)))
         cands = []
         for how, start in starts:
             if start is None:
