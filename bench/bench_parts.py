@@ -121,7 +121,7 @@ import numpy as np  # noqa: E402
 from stages.formats.gripper_file import preset  # noqa: E402
 from stages.geometry import superquadric as sq  # noqa: E402
 from stages.grasp import GraspOptions, plan_grasps  # noqa: E402
-from stages.confidence import MULTI_MIN_VIEWS, logit_from  # noqa: E402
+from stages.confidence import logit_from  # noqa: E402
 from stages.parts import PartsOptions  # noqa: E402
 from stages.reconstruct import ReconstructOptions, reconstruct_viewset  # noqa: E402
 from stages.sim import parts_suite as ps  # noqa: E402
@@ -511,11 +511,6 @@ def run_single(args):
     return rows
 
 
-def calibrated_rows(rows):
-    """The rows the several-part model is fitted on: MULTI_MIN_VIEWS views or more (fewer keep the cap)."""
-    return [r for r in rows if r["views"] >= MULTI_MIN_VIEWS]
-
-
 def _call_pair(fn, a):
     return fn(*a)
 
@@ -545,9 +540,8 @@ def main():
                     help="print the several-part constants fitted on a kept rows file and stop")
     args = ap.parse_args()
     if args.fit_from is not None:
-        rows = calibrated_rows(confidence_fit.load_rows(args.fit_from))
-        print("MULTI_A, MULTI_B = %s, %s" % confidence_fit.fit_parts_model(rows),
-              f"(from {len(rows)} rows of {MULTI_MIN_VIEWS} views or more)")
+        rows = confidence_fit.load_rows(args.fit_from)
+        print("MULTI_A, MULTI_B = %s, %s" % confidence_fit.fit_parts_model(rows), f"(from {len(rows)} rows)")
         return
     if args.fit_confidence and args.seeds != "tuning":
         ap.error("--fit-confidence fits on the tuning seeds only (--seeds tuning): the held-out ones stay unfitted")
@@ -569,10 +563,9 @@ def main():
         Path(args.json).write_text(json.dumps(rows, indent=1))
     if args.fit_confidence:
         confidence_fit.write_parts_rows(confidence_fit.PARTS_ROWS, rows, seeds[: args.limit])
-        kept = calibrated_rows(confidence_fit.load_rows(confidence_fit.PARTS_ROWS))
+        kept = confidence_fit.load_rows(confidence_fit.PARTS_ROWS)
         print("\nMULTI_A, MULTI_B = %s, %s" % confidence_fit.fit_parts_model(kept),
-              f"(from {len(kept)} rows of several parts and {MULTI_MIN_VIEWS} views or more; rows in "
-              f"{confidence_fit.PARTS_ROWS.name})")
+              f"(from {len(kept)} rows of several parts; rows in {confidence_fit.PARTS_ROWS.name})")
 
 
 if __name__ == "__main__":

@@ -72,14 +72,6 @@ WARN_BELOW = 0.5
 # suite's "not one superquadric" tuning seeds 0-7 (realistic renders, segment auto, poses off by 0.2 deg):
 # 4 of 8 (the others 0.77-0.87), less a margin, so that it never says "more likely than not" unearned.
 MULTI_PART_CAP = 0.45
-# ... from four views up, the union's own calibration: Platt scaling of the one-part model's logit z,
-# P = 1 / (1 + exp(-(MULTI_A + MULTI_B z))), fitted on the multi-part suite's tuning seeds 0-15 (64 rows
-# of several parts from five views, bench/confidence_parts_rows.json; ``bench/bench_parts.py --fit-from``
-# reproduces them). Three views are not calibrated: unions that meet every view to IoU 0.98 were under
-# 0.85 in 4 of 33 (a stool's legs, an L's inner corner: what three silhouettes leave open), and the fit on
-# them gave 0.83 to a union at IoU 0.55; they keep the cap.
-MULTI_A, MULTI_B = 1.5512, 0.9314
-MULTI_MIN_VIEWS = 4
 IOU_SHIFT_MARGIN = 0.105   # a shift of 0.105 half-sizes along one axis leaves IoU 0.9
 CENTRE_K = 0.5             # the position error per axis over the cameras' RMS pose sigma (see position_spread)
 NARROW_BELOW = 0.2          # view coverage below which the depth is not observable (views within ~30 deg)
@@ -242,24 +234,14 @@ def quality_block(x, masks, views, poses=None, refine_info=None):
         "view_coverage": coverage,
         "weakest_direction": weak_dir.tolist(),
         "features": features,
-        "confidence": confidence_from(features) if len(as_parts(x)) == 1 else several_part_confidence(features),
+        "confidence": confidence_from(features) if len(as_parts(x)) == 1 else min(confidence_from(features),
+                                                                                   MULTI_PART_CAP),
         "meaning": MEANING if len(as_parts(x)) == 1 else MEANING + MULTI_PART_MEANING,
     }
 
 
-MULTI_PART_MEANING = (f"; several parts: calibrated on unions from {MULTI_MIN_VIEWS} views up; from fewer, at most "
-                      f"{MULTI_PART_CAP} (three silhouettes of a concave object leave its shape open)")
-
-
-def several_part_confidence(features):
-    """P(union IoU >= 0.9) of a result of several parts: the Platt scaling of the one-part logit from
-    ``MULTI_MIN_VIEWS`` views up (halved for narrow views, as the one-part model is), else the one-part
-    model capped at ``MULTI_PART_CAP``."""
-    if features["views"] < MULTI_MIN_VIEWS:
-        return min(confidence_from(features), MULTI_PART_CAP)
-    u = MULTI_A + MULTI_B * logit_from(features)
-    p = 1.0 / (1.0 + math.exp(-max(min(u, 50.0), -50.0)))
-    return p * (0.5 if features["view_coverage"] < NARROW_BELOW else 1.0)
+MULTI_PART_MEANING = (f"; several parts: at most {MULTI_PART_CAP} (the share of several-part results that reached "
+                      "IoU 0.9 in simulation, until the model is calibrated on unions)")
 
 
 def quality_warnings(q):

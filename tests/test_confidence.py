@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from simulated import capture
 
-from stages.confidence import MULTI_MIN_VIEWS, MULTI_PART_CAP, view_coverage
+from stages.confidence import MULTI_PART_CAP, view_coverage
 from stages.formats.recorded import read_middlebury
 from stages.formats.viewset import View, ViewSet
 from stages.geometry.camera_model import Camera
@@ -121,7 +121,7 @@ def suite():
             cap, masks = confidence_case(group, seed)
             r = reconstruct_viewset(cap.views, ReconstructOptions(), masks=masks)
             rows.append((group, cap.doc["suite"]["kind"], accuracy_row(r.parts, cap.scene.solid, 500_000)["iou"],
-                         r.quality["confidence"], len(r.parts), len(cap.views.views)))
+                         r.quality["confidence"], len(r.parts)))
     return rows
 
 
@@ -129,23 +129,21 @@ def suite():
 def test_the_confidence_predicts_on_held_out_scenes(suite):
     """What the confidence must do (issues 11 and 19), each result judged as the union of its parts:
     >= 0.7 wherever a one-part result's IoU is >= 0.95, at most the several-part cap on a result of
-    several parts from fewer than four views, under 0.5 below IoU 0.85, ranked with the IoU (Spearman >= 0.6).
+    several parts, under 0.5 below IoU 0.85, ranked with the IoU (Spearman >= 0.6).
     bench_realistic.py --suite confidence runs the whole held-out set."""
     from scipy.stats import spearmanr
 
-    for g, kind, iou, conf, parts, n_views in suite:
-        print(f"\n{g:<22} {kind:<13} IoU {iou:.3f} confidence {conf:.2f} parts {parts}, {n_views} views")
+    for g, kind, iou, conf, parts in suite:
+        print(f"\n{g:<22} {kind:<13} IoU {iou:.3f} confidence {conf:.2f} parts {parts}")
     iou = np.array([row[2] for row in suite])
     conf = np.array([row[3] for row in suite])
     several = np.array([row[4] > 1 for row in suite])
     assert conf[(iou >= 0.95) & ~several].min() >= 0.7
-    # an L-shape and two parts come back as several parts (issue 19), whose confidence is capped where the
-    # union's model is not calibrated (under four views): never "more likely than not" there, and never 0.5
-    # or more below IoU 0.85
+    # an L-shape and two parts come back as several parts (issue 19), whose confidence is capped until the
+    # model is calibrated on unions: never "more likely than not", and never 0.5 or more below IoU 0.85
     not_one = np.array([row[1] in ("L-shape", "two parts") for row in suite])
-    few = np.array([row[5] < MULTI_MIN_VIEWS for row in suite])
     assert several[not_one].all() and not several[~not_one].any()
-    assert conf[several & few].max(initial=0.0) <= MULTI_PART_CAP
+    assert conf[several].max() <= MULTI_PART_CAP
     assert conf[iou < 0.85].max(initial=0.0) < 0.5
     assert spearmanr(conf, iou).correlation >= 0.6
 
@@ -276,33 +274,3 @@ def test_the_several_part_fit_recovers_a_known_calibration():
     f = {"worst_recall": 0.97, "second_worst_view_iou": 0.95, "camera_correction_ratio": 0.5, "views": 3,
          "view_coverage": 1.0, "position_spread": 0.0}
     assert math.isclose(1 / (1 + math.exp(-cf.logit_from(f))), cf.confidence_from(f), rel_tol=1e-12)
-
-
-def test_the_several_part_constants_are_the_fit_of_the_kept_rows():
-    """MULTI_A, MULTI_B are bench/confidence_fit.py's Platt fit on the kept rows of several parts from four
-    views up (bench/confidence_parts_rows.json: the multi-part suite's tuning seeds 0-15), to the digit; a
-    union from five views gets that calibration, from three the one-part model under the cap. On the kept
-    rows the fit gives no union under IoU 0.85 as much as 0.5 (at most 0.37)."""
-    import importlib.util
-    import math
-
-    from stages import confidence as cf
-
-    path = Path(__file__).resolve().parents[1] / "bench" / "confidence_fit.py"
-    spec = importlib.util.spec_from_file_location("confidence_fit", path)
-    fit = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(fit)
-    rows = fit.load_rows(fit.PARTS_ROWS)
-    assert {r["seed"] for r in rows} <= set(range(16))                  # tuning seeds only
-    fitted = [r for r in rows if r["views"] >= cf.MULTI_MIN_VIEWS]
-    assert len(fitted) >= 60 and fit.fit_parts_model(fitted) == (cf.MULTI_A, cf.MULTI_B)
-    p = [1 / (1 + math.exp(-(cf.MULTI_A + cf.MULTI_B * r["logit"]))) for r in fitted]
-    assert max(q for q, r in zip(p, fitted) if r["iou"] < 0.85) < 0.4
-    assert abs(np.mean(p) - np.mean([r["iou"] >= 0.9 for r in fitted])) < 0.02   # calibrated on average
-    f = {"worst_recall": 0.99, "second_worst_view_iou": 0.985, "camera_correction_ratio": 0.5, "views": 5,
-         "view_coverage": 0.9, "position_spread": 0.1}
-    z = cf.logit_from(f)
-    assert cf.several_part_confidence(f) == pytest.approx(1 / (1 + math.exp(-(cf.MULTI_A + cf.MULTI_B * z))))
-    assert cf.several_part_confidence(f) > cf.MULTI_PART_CAP
-    assert cf.several_part_confidence({**f, "views": 3}) == min(cf.confidence_from({**f, "views": 3}),
-                                                                cf.MULTI_PART_CAP)
