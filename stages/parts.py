@@ -40,7 +40,7 @@ import logging
 import math
 import warnings
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 from scipy import ndimage
@@ -51,7 +51,8 @@ from stages.errors import ShapesilError
 from stages.fit import local_rotation
 from stages.geometry import superquadric as sq
 from stages.geometry.rasterize import fill_polygons
-from stages.refine import Projector, directions, nearest_directions, outline_polygon, plane_gap, robust_loss
+from stages.refine import (Projector, corrected_pose, directions, nearest_directions, outline_polygon, plane_gap,
+                           robust_loss)
 from stages.stage_options import option
 
 log = logging.getLogger("shapesil")
@@ -412,8 +413,15 @@ class UnionResiduals:
     theta is K blocks of 11: sizes and centre normalised by (centre, scale), exponents,
     and a local rotation increment about each part's R0."""
 
-    def __init__(self, views, centre, scale, R0s, k=48, plane=None):
+    def __init__(self, views, centre, scale, R0s, k=48, plane=None, camera_sigma=None, prior_px=0.3):
         self.P = Projector(views, centre, scale)
+        # each camera's small turn (rad, its own frame) and shift (normalised) after the K blocks, with a
+        # Gaussian prior: a correction of one sigma costs as much as prior_px at every boundary point of its view
+        self.cams = camera_sigma is not None
+        if self.cams:
+            self.rot_sigma = np.asarray(camera_sigma[0], float)
+            self.shift_sigma = np.asarray(camera_sigma[1], float) / scale
+            self.prior_w = prior_px * np.sqrt([max(len(v.points), 1) for v in views])
         self.k = k
         self.R0s = R0s
         self.K = len(R0s)
@@ -439,8 +447,11 @@ class UnionResiduals:
     def __call__(self, theta, jac=False):
         if self.cache[0] is not None and np.array_equal(self.cache[0], theta):
             return (self.cache[1], self.cache[2]) if jac else self.cache[1]
-        th = theta.reshape(self.K, 11)
+        th = theta[:11 * self.K].reshape(self.K, 11)
         n, K = self.n_data, self.K
+        if self.cams:
+            cam = theta[11 * K:].reshape(-1, 6)
+            self.P.set_corrections(cam[:, :3], cam[:, 3:])
         rots = [local_rotation(self.R0s[j], th[j, 5:8]) for j in range(K)]
         Rs = np.stack([R for R, _ in rots])
         dRs = np.stack([np.stack(dR) for _, dR in rots])                     # (K, 3, 3, 3)
@@ -459,19 +470,30 @@ class UnionResiduals:
         owner = np.argmin(np.where(np.isnan(d), np.inf, d), axis=0)
         at = owner * n + np.arange(n)
         best_u, best_q = u[at], q[at]
-        hp, _, Jj = self.P.support(self.vi_pts, best_u, th[owner], Rs[owner], dRs[owner],
-                                   h_start=np.einsum("ij,ij->i", best_u, best_q))
+        got = self.P.support(self.vi_pts, best_u, th[owner], Rs[owner], dRs[owner],
+                             h_start=np.einsum("ij,ij->i", best_u, best_q), camera_jac=self.cams)
+        hp, Jj = got[0], got[2]
         r = self.f_pts * (np.einsum("ij,ij->i", best_u, self.m) - hp)
-        J = np.zeros((n, 11 * K))
+        J = np.zeros((n, 11 * K + (6 * V if self.cams else 0)))
         J[np.arange(n)[:, None], 11 * owner[:, None] + np.arange(11)] = -self.f_pts[:, None] * Jj
         r = np.clip(np.nan_to_num(r, nan=1e6, posinf=1e6, neginf=-1e6), -1e6, 1e6)
+        if self.cams:   # a camera's turn moves its outline (Jc); its shift moves it as the parts' opposite
+            cols = 11 * K + 6 * self.vi_pts[:, None]
+            J[np.arange(n)[:, None], cols + np.arange(3)] = -self.f_pts[:, None] * got[3]
+            J[np.arange(n)[:, None], cols + 3 + np.arange(3)] = self.f_pts[:, None] * Jj[:, 8:11]
+            sig = np.column_stack([np.repeat(self.rot_sigma[:, None], 3, 1), np.repeat(self.shift_sigma[:, None], 3, 1)])
+            wts = (self.prior_w[:, None] / sig).ravel()
+            r = np.concatenate([r, wts * cam.ravel()])
+            Jp = np.zeros((6 * V, J.shape[1]))
+            Jp[np.arange(6 * V), 11 * K + np.arange(6 * V)] = wts
+            J = np.vstack([J, Jp])
         if self.plane is not None:  # no part below the table: a hinge on each part's gap
             extra_r, extra_J = [], []
             w = TABLE_HINGE * math.sqrt(n)
             for j in range(self.K):
                 R, dR = rots[j]
                 g, dg = plane_gap(th[j], R, dR, self.plane)
-                row = np.zeros(11 * self.K)
+                row = np.zeros(J.shape[1])
                 if g < 0:
                     row[11 * j:11 * j + 11] = w * dg
                 extra_r.append(w * min(g, 0.0))
@@ -483,7 +505,8 @@ class UnionResiduals:
         return (r, J) if jac else r
 
 
-def refine_union(X0, silhouettes, options=None, refine_options=None, plane=None, evaluations=None, restart=0):
+def refine_union(X0, silhouettes, options=None, refine_options=None, plane=None, evaluations=None, restart=0,
+                 camera_sigma=None):
     """Refine the (K, 11) parts ``X0`` jointly against ``silhouettes`` (refine.ViewSilhouette
     list). Returns ((K, 11) parts, info).
 
@@ -492,18 +515,22 @@ def refine_union(X0, silhouettes, options=None, refine_options=None, plane=None,
     region) until one no longer lowers the robust cost by a thousandth: the outline of a union is a
     minimum over parts and over each part's outline edges, and a long solve on it stalls with its
     trust region shrunk (an L on a table: union IoU 0.81 after 60 evaluations, then 0.99 after three
-    restarted solves of 20)."""
+    restarted solves of 20). ``camera_sigma`` ((V,) rad, (V,) world units): every camera's pose is
+    corrected jointly under that Gaussian prior (``info["cameras"]``: (V, 6) turns, rad, and shifts)."""
     opt = options or PartsOptions()
     total = int(evaluations or opt.evaluations)
     X, chunk = np.atleast_2d(np.asarray(X0, float)), int(restart or total)
     used, first, info, solves = 0, None, None, 0
+    cams = None if camera_sigma is None else np.zeros((len(silhouettes), 6))
     while used < total:
-        X_new, info = _union_solve(X, silhouettes, min(chunk, total - used), refine_options, plane)
+        X_new, info = _union_solve(X, silhouettes, min(chunk, total - used), refine_options, plane,
+                                   None if cams is None else (camera_sigma, cams))
         used, solves = used + info["evaluations"], solves + 1
         first = first or info
         if not np.all(np.isfinite(X_new)):
             break
         X = X_new
+        cams = info.get("cameras", cams)
         if info["robust_cost"] >= (1.0 - 1e-3) * info["robust_cost_before"]:
             break
     return X, {**info, "rms_before_px": first["rms_before_px"], "robust_cost_before": first["robust_cost_before"],
@@ -517,8 +544,10 @@ def _robust_cost(r, loss, f_scale):
     return float(0.5 * f_scale ** 2 * np.sum(loss((r / f_scale) ** 2)[0]))
 
 
-def _union_solve(X0, silhouettes, evaluations, refine_options=None, plane=None):
-    """One least-squares solve of ``refine_union`` from the (K, 11) parts ``X0``, at most ``evaluations``."""
+def _union_solve(X0, silhouettes, evaluations, refine_options=None, plane=None, cameras=None):
+    """One least-squares solve of ``refine_union`` from the (K, 11) parts ``X0``, at most ``evaluations``;
+    ``cameras``: (sigmas (rot (V,) rad, shift (V,) world), start (V, 6) turn and world shift) to correct
+    every camera jointly (``info["cameras"]``: (V, 6) turns and world shifts)."""
     X0 = np.atleast_2d(np.asarray(X0, float))
     K = len(X0)
     lo_all = np.array([x[8:11] - np.abs(sq.rotation(x)) @ x[:3] for x in X0]).min(axis=0)
@@ -531,7 +560,14 @@ def _union_solve(X0, silhouettes, evaluations, refine_options=None, plane=None):
     lo = np.tile(np.r_[[1e-3] * 3, [_E_MIN] * 2, [-np.inf] * 6], K)
     hi = np.tile(np.r_[[np.inf] * 3, [_E_MAX] * 2, [np.inf] * 6], K)
     th0 = np.clip(th0, lo + 1e-9, hi - 1e-9)
-    model = UnionResiduals(silhouettes, centre, scale, R0s, plane=plane)
+    model = UnionResiduals(silhouettes, centre, scale, R0s, plane=plane,
+                           camera_sigma=None if cameras is None else cameras[0],
+                           prior_px=float(getattr(refine_options, "pose_prior_px", 0.3)))
+    if cameras is not None:
+        start = np.asarray(cameras[1], float).reshape(-1, 6) / np.r_[[1.0] * 3, [scale] * 3]
+        sig = np.column_stack([np.repeat(model.rot_sigma[:, None], 3, 1), np.repeat(model.shift_sigma[:, None], 3, 1)])
+        lo, hi = np.r_[lo, -10 * sig.ravel()], np.r_[hi, 10 * sig.ravel()]
+        th0 = np.r_[th0, np.clip(start.ravel(), lo[11 * K:] + 1e-12, hi[11 * K:] - 1e-12)]
     loss = robust_loss(getattr(refine_options, "loss", "soft_l1"), model.n_data)
     f_scale = float(getattr(refine_options, "loss_scale", 1.0))
     # wild probes reach behind a camera (support() marks them NaN) and overflow on the way; the residuals
@@ -542,7 +578,7 @@ def _union_solve(X0, silhouettes, evaluations, refine_options=None, plane=None):
         sol = least_squares(lambda t: model(t), th0, jac=lambda t: model(t, jac=True)[1], bounds=(lo, hi),
                             loss=loss, f_scale=f_scale, max_nfev=evaluations)  # x_scale="jac" stalled on sharp parts
         cost0 = _robust_cost(r0, loss, f_scale)
-    th = sol.x.reshape(K, 11)
+    th = sol.x[:11 * K].reshape(K, 11)
     X = []
     for j in range(K):
         R, _ = local_rotation(R0s[j], th[j, 5:8])
@@ -551,6 +587,8 @@ def _union_solve(X0, silhouettes, evaluations, refine_options=None, plane=None):
     info = {"rms_before_px": float(np.sqrt(np.mean(r0[:model.n_data] ** 2))),
             "rms_after_px": float(np.sqrt(np.mean(res ** 2))), "evaluations": int(sol.nfev),
             "robust_cost": float(sol.cost), "robust_cost_before": cost0, "boundary_points": int(model.n_data)}
+    if cameras is not None:
+        info["cameras"] = (sol.x[11 * K:].reshape(-1, 6) * np.r_[[1.0] * 3, [scale] * 3])
     return np.array(X), info
 
 
@@ -626,6 +664,7 @@ def prune_parts(X, masks, views, tolerance, small=0.1):
 class PartsDecision:
     parts: np.ndarray       # (K, 11) the chosen parts
     info: dict              # what was tried and why this was chosen
+    world_from_camera: list | None = None   # the cameras as the union corrected them ((4, 4) each), if it did
 
 
 def grow_start(X_prev, hull):
@@ -674,19 +713,34 @@ def rule_step(best, cand, opt, forced, misses, fewer_slack=0.0):
     return best, misses + 1
 
 
-def _polish(best, masks, views, silhouettes, opt, refine_options, plane, info):
+def _polish(best, masks, views, silhouettes, opt, refine_options, plane, info, camera_sigma=None):
     """The chosen (parts, disagreement, BIC) refined further in restarted solves (``refine_union``'s
-    ``restart``), kept when the silhouettes agree with it at least as well (within a quarter of the
-    absolute margin, the pruning's tolerance); ``info["polish"]`` says what it did. Several parts only:
-    one part is the one-part refinement's answer."""
+    ``restart``), with every camera's pose corrected under ``camera_sigma`` when given (the one-part
+    refinement's prior: no view's pose is exact, and a union refined on wrong poses fits their error),
+    kept when the silhouettes agree with it at least as well, through the corrected cameras (within a
+    quarter of the absolute margin, the pruning's tolerance); ``info["polish"]`` says what it did.
+    Several parts only: one part is the one-part refinement's answer. Returns (best, corrected
+    world_from_camera list or None)."""
     X = best[0]
     if len(X) < 2 or opt.polish_evals <= 0:
-        return best
-    Xp, rinfo = refine_union(X, silhouettes, opt, refine_options, plane, opt.polish_evals, opt.restart_evals)
-    ep = disagreement(Xp, masks, views) if np.all(np.isfinite(Xp)) else math.inf
+        return best, None
+    Xp, rinfo = refine_union(X, silhouettes, opt, refine_options, plane, opt.polish_evals, opt.restart_evals,
+                             camera_sigma)
+    cams = rinfo.pop("cameras", None)
+    seen = views
+    if cams is not None:
+        seen = [replace(v, world_from_camera=corrected_pose(v.camera_from_world, c[:3], c[3:])) for v, c in
+                zip(views, cams)]
+        rinfo["camera_turn_deg"] = [float(np.degrees(np.linalg.norm(c[:3]))) for c in cams]
+        rinfo["camera_shift"] = [float(np.linalg.norm(c[3:])) for c in cams]
+    ep = disagreement(Xp, masks, seen) if np.all(np.isfinite(Xp)) else math.inf
     kept = ep <= best[1] + 0.25 * opt.gain_abs
-    info["polish"] = {"disagreement": ep, "kept": bool(kept), "refine": rinfo}
-    return (Xp, ep, bic(outline_residuals(Xp, silhouettes), 11 * len(Xp))) if kept else best
+    info["polish"] = {"disagreement": ep, "kept": bool(kept), "cameras_corrected": cams is not None,
+                      "refine": rinfo}
+    if not kept:
+        return best, None
+    poses = None if cams is None else [v.world_from_camera for v in seen]
+    return (Xp, ep, bic(outline_residuals(Xp, silhouettes), 11 * len(Xp))), poses
 
 
 def _selection_rule(opt, forced):
@@ -726,7 +780,7 @@ def parts_gate(points, options=None):
 
 
 def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_options=None, plane=None,
-                 concavity=None):
+                 concavity=None, camera_sigma=None):
     """The parts that describe the object: from the one-part answer ``x1`` (11,), the carved
     cloud (N, 3), the silhouettes (masks, views; and their refinement form). For each number
     of parts K two starts are refined (the hull cut into K convex pieces, and the best K - 1
@@ -780,11 +834,11 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
     if forced and len(best[0]) != forced:
         raise ShapesilError(f"--parts {forced}: found no start of {forced} parts in the visual hull "
                             f"(tried up to {max((t['parts'] for t in tried), default=1)})")
-    best = _polish(best, masks, views, silhouettes, opt, refine_options, plane, info)
+    best, poses = _polish(best, masks, views, silhouettes, opt, refine_options, plane, info, camera_sigma)
     n = len(best[0])
     info.update(chosen=n, tried=tried, voxel_size=hull.size, time_s=time.perf_counter() - t0,
                 reason="forced" if forced else ("one superquadric explains the silhouettes as well" if n == 1
                                                 else f"{n} parts agree clearly better"))
     log.info("parts: %d chosen (%s; tried %s), %.0f ms", n, info["reason"],
              ", ".join(f"{t['parts']}: {t['disagreement']:.3f}" for t in tried), 1000 * info["time_s"])
-    return PartsDecision(best[0], info)
+    return PartsDecision(best[0], info, poses)

@@ -151,7 +151,7 @@ def refine_on_views(x_thesis, masks, views, opt, plane=None, calibration=None, p
                       "principal box instead")
     if plane is not None:
         x = rest_on_plane(x, plane)
-    X = None
+    X = union_poses = None
     opt = replace(opt, refine=opt.refine.for_silhouettes(given))
     if opt.do_refine:
         t0 = time.perf_counter()
@@ -171,11 +171,11 @@ def refine_on_views(x_thesis, masks, views, opt, plane=None, calibration=None, p
         if gate.asked:
             t0 = time.perf_counter()
             decision = choose_parts(_canonical(x1, plane), points, masks, views, silhouettes, opt.parts, opt.refine,
-                                    plane, concavity=gate.concavity)
+                                    plane, concavity=gate.concavity, camera_sigma=_camera_sigma(refine_info, views))
             parts_info = decision.info
             t["parts"] = time.perf_counter() - t0
             if len(decision.parts) > 1:
-                X = decision.parts
+                X, union_poses = decision.parts, decision.world_from_camera
         if X is None and one_opt is not opt.refine:
             t0 = time.perf_counter()
             x1, refine_info = refine(x, silhouettes, opt.refine, progress=StepProgress(progress, "refine"),
@@ -195,6 +195,8 @@ def refine_on_views(x_thesis, masks, views, opt, plane=None, calibration=None, p
         poses = [v.world_from_camera for v in views]
         if len(X) == 1 and refine_info and refine_info.camera_corrections:
             poses = list(refine_info.world_from_camera([v.name for v in views]))
+        elif len(X) > 1 and union_poses is not None:
+            poses = list(union_poses)
         quality = quality_block(X[0] if len(X) == 1 else X, masks, views, poses=poses, refine_info=refine_info)
         warnings += quality_warnings(quality)
         t["quality"] = time.perf_counter() - t0
@@ -202,6 +204,14 @@ def refine_on_views(x_thesis, masks, views, opt, plane=None, calibration=None, p
                  quality["worst_view"], quality["worst_view_iou"], quality["view_coverage"], quality["confidence"],
                  1000 * t["quality"])
     return X, refine_info, parts_info, quality, warnings, t
+
+
+def _camera_sigma(refine_info, views):
+    """((V,) rad, (V,) view units): the one-part refinement's camera prior, for the union's; None if it had none."""
+    prior = refine_info.camera_prior if refine_info is not None else None
+    if not prior or any(v.name not in prior for v in views):
+        return None
+    return (np.radians([prior[v.name].rotation_deg for v in views]), np.array([prior[v.name].shift for v in views]))
 
 
 def _cloud_radius(points):
