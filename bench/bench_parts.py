@@ -133,7 +133,8 @@ from seed_lists import each, parse_seeds  # noqa: E402  (bench/, beside this scr
 CELLS = 1_000_000
 CONFIDENT = 0.5        # "confident": the confidence at or above this ...
 WRONG_BELOW = 0.85     # ... and the union IoU below this
-SEED_SETS = {"tuning": ps.TUNING_SEEDS, "held-out": ps.HELD_OUT_SEEDS, "first-held-out": ps.FIRST_HELD_OUT_SEEDS}
+SEED_SETS = {"tuning": ps.TUNING_SEEDS, "held-out": ps.HELD_OUT_SEEDS, "first-held-out": ps.FIRST_HELD_OUT_SEEDS,
+             "second-held-out": ps.SECOND_HELD_OUT_SEEDS}
 
 
 # --- scoring -----------------------------------------------------------------------------------
@@ -517,8 +518,8 @@ def _call_pair(fn, a):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", default="tuning", help="tuning (0-15), held-out (350-397), first-held-out "
-                    "(300-347, since looked at), or a list such as 350-353,360")
+    ap.add_argument("--seeds", default="tuning", help="tuning (0-15), held-out (450-497), first-held-out "
+                    "(300-347) or second-held-out (350-397; both since looked at), or a list such as 450-453,460")
     ap.add_argument("--limit", type=int, default=None, help="only the first N seeds of the set")
     ap.add_argument("--conditions", type=parse_conditions, default=parse_conditions("all"),
                     help="comma-separated: any of ideal, realistic, 3, 5, table, air (an axis left out: all of it)")
@@ -557,7 +558,7 @@ def main():
             try:
                 seeds = parse_seeds(args.seeds)
             except ValueError:
-                ap.error(f"--seeds: expected tuning, held-out, first-held-out or a list such as 350-353, not {args.seeds!r}")
+                ap.error(f"--seeds: expected a seed set's name or a list such as 450-453, not {args.seeds!r}")
         rows = run_parts(args, seeds[: args.limit])
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))

@@ -444,6 +444,10 @@ class UnionResiduals:
         # evaluations that the window missed the nearest edge, and the L took a third part
         self.warm = None
 
+    def sigmas(self):
+        """(V, 6) the prior's sigma of every camera's turn (rad) and shift (normalised)."""
+        return np.column_stack([np.repeat(self.rot_sigma[:, None], 3, 1), np.repeat(self.shift_sigma[:, None], 3, 1)])
+
     def __call__(self, theta, jac=False):
         if self.cache[0] is not None and np.array_equal(self.cache[0], theta):
             return (self.cache[1], self.cache[2]) if jac else self.cache[1]
@@ -481,8 +485,7 @@ class UnionResiduals:
             cols = 11 * K + 6 * self.vi_pts[:, None]
             J[np.arange(n)[:, None], cols + np.arange(3)] = -self.f_pts[:, None] * got[3]
             J[np.arange(n)[:, None], cols + 3 + np.arange(3)] = self.f_pts[:, None] * Jj[:, 8:11]
-            sig = np.column_stack([np.repeat(self.rot_sigma[:, None], 3, 1), np.repeat(self.shift_sigma[:, None], 3, 1)])
-            wts = (self.prior_w[:, None] / sig).ravel()
+            wts = (self.prior_w[:, None] / self.sigmas()).ravel()
             r = np.concatenate([r, wts * cam.ravel()])
             Jp = np.zeros((6 * V, J.shape[1]))
             Jp[np.arange(6 * V), 11 * K + np.arange(6 * V)] = wts
@@ -565,7 +568,7 @@ def _union_solve(X0, silhouettes, evaluations, refine_options=None, plane=None, 
                            prior_px=float(getattr(refine_options, "pose_prior_px", 0.3)))
     if cameras is not None:
         start = np.asarray(cameras[1], float).reshape(-1, 6) / np.r_[[1.0] * 3, [scale] * 3]
-        sig = np.column_stack([np.repeat(model.rot_sigma[:, None], 3, 1), np.repeat(model.shift_sigma[:, None], 3, 1)])
+        sig = model.sigmas()
         lo, hi = np.r_[lo, -10 * sig.ravel()], np.r_[hi, 10 * sig.ravel()]
         th0 = np.r_[th0, np.clip(start.ravel(), lo[11 * K:] + 1e-12, hi[11 * K:] - 1e-12)]
     loss = robust_loss(getattr(refine_options, "loss", "soft_l1"), model.n_data)

@@ -371,3 +371,43 @@ def test_a_diverged_thesis_fit_is_replaced_by_the_clouds_box():
     assert box[8:11] == pytest.approx([0.5, 0.1, 0.03], abs=0.003)
     # it spans the cloud: every point within the box grown by the rounding of its corners (3^(e/2), e = 0.5)
     assert np.all(inside_outside(box, pts) ** 0.25 <= 3 ** 0.25 + 1e-9)
+
+
+def test_the_unions_camera_columns_are_the_derivatives_of_its_residuals():
+    """UnionResiduals with every camera corrected (a turn and a shift per view after the parts): its
+    analytic Jacobian's camera columns and its prior rows against central differences, at a union and
+    cameras off the truth (the polish corrects the poses through them)."""
+    from stages.parts import UnionResiduals
+    from stages.refine import RefineOptions, prepare_view
+
+    sc, vs, masks = capture(L_shape())
+    sil = [prepare_view(m, v.camera, v.world_from_camera, v.name, RefineOptions()) for m, v in zip(masks, vs.views)]
+    X = np.array([[0.075, 0.02, 0.02, 0.3, 0.3, 0, 0, 0, 0.0, 0, 0], [0.02, 0.02, 0.075, 0.3, 0.3, 0, 0, 0, 0.055, 0, 0.055]])
+    centre, scale = X[:, 8:11].mean(axis=0), 0.1
+    V = len(sil)
+    model = UnionResiduals(sil, centre, scale, [sq.rotation(x) for x in X],
+                           camera_sigma=(np.radians([0.2] * V), np.full(V, 0.001)))
+    rng = np.random.default_rng(4)
+    th = np.concatenate([np.r_[x[0:3] / scale, x[3:5], rng.normal(0, 0.02, 3), (x[8:11] - centre) / scale] for x in X])
+    th = np.r_[th * (1 + rng.normal(0, 0.01, len(th))), rng.normal(0, 1, 6 * V) * model.sigmas().ravel()]
+    r, J = model(th, jac=True)
+    n = model.n_data
+    assert J.shape == (n + 6 * V, 22 + 6 * V) and r.shape == (n + 6 * V,)
+    for col in range(22, 22 + 6 * V):
+        h = 1e-6
+        up, down = th.copy(), th.copy()
+        up[col] += h
+        down[col] -= h
+        fd = (model(up) - model(down)) / (2 * h)
+        mine = model.vi_pts == (col - 22) // 6        # the boundary points of this column's view
+        assert not J[:n, col][~mine].any() and np.abs(fd[:n][~mine]).max() < 1e-3 * np.abs(fd[:n]).max()
+        # the residual's own Gauss-Newton form (the nearest outline direction held, as for the parts'
+        # columns): the median point agrees to 5 %, and the columns are the differences (correlation); a roll
+        # about the optical axis moves the outline along itself, where holding the direction costs most (at a
+        # box's corners the nearest direction swings): its median within 12 %
+        big = mine & (np.abs(J[:n, col]) > 1e-3 * np.abs(J[:n, col]).max())
+        roll = (col - 22) % 6 == 2
+        assert np.median(fd[:n][big] / J[:n, col][big]) == pytest.approx(1.0, abs=0.12 if roll else 0.05), col
+        assert roll or np.corrcoef(fd[:n][mine], J[:n, col][mine])[0, 1] > 0.9, col
+        assert fd[n:] == pytest.approx(J[n:, col], rel=1e-6, abs=1e-6)
+    assert np.count_nonzero(J[:n, 22:]) > 0
