@@ -249,8 +249,8 @@ def test_auto_keeps_one_superquadric_one_part(name):
     assert iou > 0.97
 
 
-# measured (exact silhouettes, 1280x960, three views 0.5 m from the 35.26 deg triad): union IoU L 0.985 (2 parts),
-# hammer 0.974 (2), balls 0.997 (2), mug 0.991 (2) (2026-12-24; before the union's polish: 0.943, 0.879 with
+# measured (exact silhouettes, 1280x960, three views 0.5 m from the 35.26 deg triad): union IoU L 0.987 (2 parts),
+# hammer 0.973 (2), balls 0.997 (2), mug 0.990 (2) (2026-12-24; before the union's polish: 0.943, 0.879 with
 # 4 parts, 0.997, 0.988); one superquadric: 0.44, 0.42, 0.68, 0.73
 @pytest.mark.slow
 @pytest.mark.parametrize("name, obj, bound, counts, one_part_below", [
@@ -296,9 +296,10 @@ def test_an_L_lying_on_the_table_is_fitted_to_the_views_then_kept_above_the_tabl
 # conditions (ideal: exact silhouettes and poses; realistic: clutter, segment auto, cameras off by
 # 0.2 deg / 0.2 %). bench/bench_parts.py runs the whole held-out set; these are apart from it.
 SUITE_TEST_SEEDS = tuple(range(900, 908))
-# measured (2026-12-24): ideal mean 0.942, min 0.758 (the stool, 3 of 4 parts); realistic mean 0.867, min 0.736
-# (the stool); every one of the 16 several parts, none confident and wrong
-IDEAL_MEAN, IDEAL_MIN, REAL_MEAN, REAL_MIN = 0.93, 0.74, 0.855, 0.72
+# measured (2026-12-24): ideal mean 0.941, min 0.758 (the stool, 3 of 4 parts); realistic mean 0.904, min 0.736
+# (the stool; 0.867 before the union's polish corrected the cameras); every one of the 16 several parts, none
+# confident and wrong
+IDEAL_MEAN, IDEAL_MIN, REAL_MEAN, REAL_MIN = 0.93, 0.74, 0.89, 0.72
 
 
 @pytest.fixture(scope="module")
