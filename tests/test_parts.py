@@ -383,7 +383,8 @@ def test_the_unions_camera_columns_are_the_derivatives_of_its_residuals():
 
     sc, vs, masks = capture(L_shape())
     sil = [prepare_view(m, v.camera, v.world_from_camera, v.name, RefineOptions()) for m, v in zip(masks, vs.views)]
-    X = np.array([[0.075, 0.02, 0.02, 0.3, 0.3, 0, 0, 0, 0.0, 0, 0], [0.02, 0.02, 0.075, 0.3, 0.3, 0, 0, 0, 0.055, 0, 0.055]])
+    X = np.array([[0.075, 0.02, 0.02, 0.3, 0.3, 0, 0, 0, 0.0, 0, 0],
+                  [0.02, 0.02, 0.075, 0.3, 0.3, 0, 0, 0, 0.055, 0, 0.055]])
     centre, scale = X[:, 8:11].mean(axis=0), 0.1
     V = len(sil)
     model = UnionResiduals(sil, centre, scale, [sq.rotation(x) for x in X],
