@@ -722,11 +722,11 @@ def _polish(best, masks, views, silhouettes, opt, refine_options, plane, info, c
     refinement's prior: no view's pose is exact, and a union refined on wrong poses fits their error),
     kept when the silhouettes agree with it at least as well, through the corrected cameras (within a
     quarter of the absolute margin, the pruning's tolerance); ``info["polish"]`` says what it did.
-    Several parts only: one part is the one-part refinement's answer. Returns (best, corrected
-    world_from_camera list or None)."""
+    Several parts only: one part is the one-part refinement's answer. Returns ((K, 11) parts, the
+    corrected world_from_camera list or None)."""
     X = best[0]
     if len(X) < 2 or opt.polish_evals <= 0:
-        return best, None
+        return X, None
     Xp, rinfo = refine_union(X, silhouettes, opt, refine_options, plane, opt.polish_evals, opt.restart_evals,
                              camera_sigma)
     cams = rinfo.pop("cameras", None)
@@ -741,9 +741,8 @@ def _polish(best, masks, views, silhouettes, opt, refine_options, plane, info, c
     info["polish"] = {"disagreement": ep, "kept": bool(kept), "cameras_corrected": cams is not None,
                       "refine": rinfo}
     if not kept:
-        return best, None
-    poses = None if cams is None else [v.world_from_camera for v in seen]
-    return (Xp, ep, bic(outline_residuals(Xp, silhouettes), 11 * len(Xp))), poses
+        return X, None
+    return Xp, (None if cams is None else [v.world_from_camera for v in seen])
 
 
 def _selection_rule(opt, forced):
@@ -837,11 +836,11 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
     if forced and len(best[0]) != forced:
         raise ShapesilError(f"--parts {forced}: found no start of {forced} parts in the visual hull "
                             f"(tried up to {max((t['parts'] for t in tried), default=1)})")
-    best, poses = _polish(best, masks, views, silhouettes, opt, refine_options, plane, info, camera_sigma)
-    n = len(best[0])
+    chosen, poses = _polish(best, masks, views, silhouettes, opt, refine_options, plane, info, camera_sigma)
+    n = len(chosen)
     info.update(chosen=n, tried=tried, voxel_size=hull.size, time_s=time.perf_counter() - t0,
                 reason="forced" if forced else ("one superquadric explains the silhouettes as well" if n == 1
                                                 else f"{n} parts agree clearly better"))
     log.info("parts: %d chosen (%s; tried %s), %.0f ms", n, info["reason"],
              ", ".join(f"{t['parts']}: {t['disagreement']:.3f}" for t in tried), 1000 * info["time_s"])
-    return PartsDecision(best[0], info, poses)
+    return PartsDecision(chosen, info, poses)
