@@ -271,6 +271,11 @@ def scene_row(seed, family, condition, views, placement, parts, max_parts, peer,
     row.update(found_parts=int(len(X)), confidence=float(r.quality["confidence"]), t_reconstruct=dt,
                cpu_reconstruct=dc, parts=X.tolist(), features=r.quality["features"],
                logit=float(logit_from(r.quality["features"])))
+    # what the model selection tried (to replay a different rule on the same candidates) and where the time went
+    pi = r.parts_info or {}
+    keys = ("start", "pieces", "parts", "disagreement", "bic")
+    row.update(tried=[{k: t.get(k) for k in keys} for t in pi.get("tried", [])],
+               t_parts=float(pi.get("time_s", 0.0)), t_one_part=float(r.refine_info.time_s if r.refine_info else 0.0))
     row.update(score(X, cap.scene.solid, cells))
     row.update(grasp_top1(X, r.quality, cap, seed))
     if peer:
