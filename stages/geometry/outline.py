@@ -61,6 +61,12 @@ def support_with_grad(m, a, e):
     ((N, 3), (N, 2): several superquadrics at once). Returns h (N,), dh/dm = the support point X*
     (N, 3), dh/da (N, 3), dh/de (N, 2).
     """
+    return _support_grad(_support(m, a, e))
+
+
+def _support(m, a, e):
+    """h (N,), X (N, 3) and what ``_support_grad`` needs of them: Newton's steps on the outline need h and X
+    only (the derivatives in a, e are a quarter of the work, and only the last step's are used)."""
     a = np.asarray(a)
     e = np.asarray(e)
     e1, e2 = e[..., 0], e[..., 1]
@@ -78,9 +84,15 @@ def support_with_grad(m, a, e):
     X[:, 0] = h * gx / am[:, 0] * sm[:, 0]
     X[:, 1] = h * gy / am[:, 1] * sm[:, 1]
     X[:, 2] = h * gz / am[:, 2] * sm[:, 2]
-    da = np.empty_like(m)
+    return h, X, (a, q1, q2, lx, ly, lz, la, Lh, tx, ty, s1, s1z, gx, gy, gz)
+
+
+def _support_grad(support):
+    """(h, X, dh/da (N, 3), dh/de (N, 2)) from ``_support``'s answer."""
+    h, X, (a, q1, q2, lx, ly, lz, la, Lh, tx, ty, s1, s1z, gx, gy, gz) = support
+    da = np.empty_like(X)
     da[:, 0], da[:, 1], da[:, 2] = h * gx / a[..., 0], h * gy / a[..., 1], h * gz / a[..., 2]
-    de = np.empty((len(m), 2))
+    de = np.empty((len(X), 2))
     de[:, 0] = h * (s1 * la + s1z * lz - Lh) * q1 / 2.0
     de[:, 1] = h * s1 * (tx * lx + ty * ly - la) * q2 / 2.0
     return h, X, da, de
@@ -122,22 +134,26 @@ def touching_points(A, B, d, R, a, e, h_start=None, iterations=40):
     h_centre = np.einsum("ij,ij->i", A, d) / np.maximum(np.einsum("ij,ij->i", B, d), _TINY)
     h = h_centre.copy() if h_start is None else np.where(np.isfinite(h_start), h_start, h_centre)
     with np.errstate(all="ignore"):
+        at = None   # the support at the current h, once a step from it is below 1e-12: h stays there
         for _ in range(iterations):
             n = A - h[:, None] * B
-            hl, X, _, _ = support_with_grad(to_local(n, R), a, e)
-            g = np.einsum("ij,ij->i", n, d) + hl
-            gp = -np.einsum("ij,ij->i", B, d + to_world(X, R))  # = -depth of the touching point (< 0)
-            step = g / np.minimum(gp, -_TINY)
+            got = _support(to_local(n, R), a, e)
+            W = d + to_world(got[1], R)
+            g = np.einsum("ij,ij->i", n, d) + got[0]
+            step = g / np.minimum(-np.einsum("ij,ij->i", B, W), -_TINY)   # g' = -depth of the touching point
             bad = ~np.isfinite(step)
             if bad.any():
                 h = np.where(bad, h_centre, h - np.where(bad, 0.0, step))
                 continue
-            h = h - step
             if np.abs(step).max(initial=0.0) < 1e-12:
+                at = got
                 break
-        n = A - h[:, None] * B
-        hl, X, da, de = support_with_grad(to_local(n, R), a, e)
-        W = d + to_world(X, R)
+            h = h - step
+        if at is None:
+            n = A - h[:, None] * B
+            at = _support(to_local(n, R), a, e)
+            W = d + to_world(at[1], R)
+        hl, X, da, de = _support_grad(at)
         lost = ~(np.einsum("ij,ij->i", B, W) > _TINY)
         if lost.any():  # NaN on purpose from here: no warning for it
             h = np.where(lost, np.nan, h)
