@@ -51,8 +51,8 @@ from stages.errors import ShapesilError
 from stages.fit import local_rotation
 from stages.geometry import superquadric as sq
 from stages.geometry.rasterize import fill_polygons
-from stages.refine import (Projector, corrected_pose, directions, nearest_directions, outline_polygon, plane_gap,
-                           robust_loss)
+from stages.refine import (Projector, corrected_pose, directions, nearest_directions, outline_distances,
+                           outline_polygon, plane_gap, robust_loss)
 from stages.stage_options import option
 
 log = logging.getLogger("shapesil")
@@ -465,15 +465,14 @@ class UnionResiduals:
         h, touch, _ = self.P.support(np.tile(self.vi_poly, K), np.tile(self.u_all, (K, 1)), th[part], Rs[part],
                                      h_start=self.warm)
         self.warm = h
-        # each boundary point against each part's outline in its view: the union's distance is the least
+        # each boundary point against each part's outline in its view: the union's distance is the least (the
+        # parts compared by their outlines' edge lines, the nearest point found on the nearest part's only)
         V = len(self.points)
-        pts = np.tile(self.m, (K, 1))
+        polys = touch.reshape(K * V, self.k, 2)
         outline = np.repeat(np.arange(K), n) * V + np.tile(self.vi_pts, K)     # part j, view i: j V + i
-        u, q, _ = nearest_directions(pts, touch.reshape(K * V, self.k, 2), self.u_poly, group=outline)
-        d = np.einsum("ij,ij->i", u, pts - q).reshape(K, n)
+        d = outline_distances(np.tile(self.m, (K, 1)), polys, self.u_poly, group=outline).reshape(K, n)
         owner = np.argmin(np.where(np.isnan(d), np.inf, d), axis=0)
-        at = owner * n + np.arange(n)
-        best_u, best_q = u[at], q[at]
+        best_u, best_q, _ = nearest_directions(self.m, polys, self.u_poly, group=owner * V + self.vi_pts)
         got = self.P.support(self.vi_pts, best_u, th[owner], Rs[owner], dRs[owner],
                              h_start=np.einsum("ij,ij->i", best_u, best_q), camera_jac=self.cams)
         hp, Jj = got[0], got[2]

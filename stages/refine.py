@@ -481,28 +481,14 @@ def nearest_directions(points, poly, u_poly, hint=None, window=4, group=None):
     a = poly if poly.ndim == 3 else poly[None]                   # (G, K, 2)
     K = a.shape[1]
     g = None if group is None else np.asarray(group)
-    e = np.roll(a, -1, axis=1) - a
-    L2 = np.einsum("gkj,gkj->gk", e, e)
-    normal = np.stack([e[..., 1], -e[..., 0]], axis=-1)
-    nl = np.linalg.norm(normal, axis=-1)
-    normal = np.where(nl[..., None] > 0, normal / np.maximum(nl, 1e-300)[..., None], u_poly)
+    e, L2, normal = _edges(a, u_poly)
     if hint is None:
         # the edge whose line lies farthest from the point: for a convex outline the point's distance is
         # the largest of its distances to the supporting lines (inside: that edge's line; outside: that
         # distance rises to one maximum over directions, so the nearest point is on that edge or its end);
         # two edges either side are searched too, for rounding. One (P, K) product instead of every point
         # against every edge segment
-        offset = np.einsum("gkj,gkj->gk", a, normal)
-        if len(a) == 1:
-            lines = points @ normal[0].T - offset[0]
-        else:  # each outline's points in one product
-            lines = np.empty((len(points), K))
-            order = np.argsort(g, kind="stable")
-            bounds = np.searchsorted(g[order], np.arange(len(a) + 1))
-            for gi in range(len(a)):
-                rows = order[bounds[gi]:bounds[gi + 1]]
-                lines[rows] = points[rows] @ normal[gi].T - offset[gi]
-        hint, window = lines.argmax(axis=1), min(window, 2)
+        hint, window = _line_distances(points, a, normal, g).argmax(axis=1), min(window, 2)
     cand = (hint[:, None] + np.arange(-window, window + 1)[None]) % K
     flat = cand if group is None else g[:, None] * K + cand       # (P, C) into the outlines' (G K) edges
     ac, ec, Lc = a.reshape(-1, 2)[flat], e.reshape(-1, 2)[flat], L2.reshape(-1)[flat]   # (P, C, 2)
@@ -522,6 +508,43 @@ def nearest_directions(points, poly, u_poly, hint=None, window=4, group=None):
     inside = np.einsum("ij,ij->i", out, nk) < 0
     u = np.where((inside | (on < 1e-15))[:, None], nk, out / np.maximum(on, 1e-300)[:, None])
     return u, qn, k
+
+
+def _edges(a, u_poly):
+    """Edges (G, K, 2), their squared lengths (G, K) and outward unit normals (G, K, 2) of the outlines
+    ``a`` (G, K, 2) (a degenerate edge takes its vertex's direction from ``u_poly`` as its normal)."""
+    e = np.roll(a, -1, axis=1) - a
+    L2 = np.einsum("gkj,gkj->gk", e, e)
+    normal = np.stack([e[..., 1], -e[..., 0]], axis=-1)
+    nl = np.linalg.norm(normal, axis=-1)
+    normal = np.where(nl[..., None] > 0, normal / np.maximum(nl, 1e-300)[..., None], u_poly)
+    return e, L2, normal
+
+
+def _line_distances(points, a, normal, g=None):
+    """(P, K) each point's signed distance to the line of every edge of its outline (``g`` (P,) which of
+    the outlines ``a`` (G, K, 2); None: the one)."""
+    offset = np.einsum("gkj,gkj->gk", a, normal)
+    if len(a) == 1:
+        return points @ normal[0].T - offset[0]
+    lines = np.empty((len(points), a.shape[1]))   # each outline's points in one product
+    order = np.argsort(g, kind="stable")
+    bounds = np.searchsorted(g[order], np.arange(len(a) + 1))
+    for gi in range(len(a)):
+        rows = order[bounds[gi]:bounds[gi + 1]]
+        lines[rows] = points[rows] @ normal[gi].T - offset[gi]
+    return lines
+
+
+def outline_distances(points, poly, u_poly, group=None):
+    """(P,) the signed distance of each point to its convex outline (``nearest_directions``' arguments) as
+    the largest of its distances to the edges' lines: exact inside and where the nearest point is on an
+    edge, within 1 % of it beside a vertex (48 directions: neighbouring edges' normals 15 deg apart at most); NaN where the outline is lost. What
+    ``parts.UnionResiduals`` asks of every part to find the one nearest each point, before the exact
+    nearest point on that part's outline only."""
+    a = poly if poly.ndim == 3 else poly[None]
+    _, _, normal = _edges(a, u_poly)
+    return _line_distances(points, a, normal, None if group is None else np.asarray(group)).max(axis=1)
 
 
 def _finite(r, limit=1e6):
@@ -1066,7 +1089,7 @@ class _Refinement:
             progress(1, 1, label)
         best = (self.solve(self.outline, R0, th, self.evals * opt.max_evals, method=method), label, R0)
         tried = [label]
-        if self.needs_retry(best[0]):
+        if opt.retries > 0 and self.needs_retry(best[0]):   # (no retries: nothing to probe them for)
             more = probes[1:] + self.probe_all(_retry_candidates(self.to_x(R0, best[0].x), self.x0, opt, self.plane),
                                                False)
             chosen = sorted(more, key=lambda p: p[0])[: opt.retries]
