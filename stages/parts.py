@@ -51,8 +51,8 @@ from stages.errors import ShapesilError
 from stages.fit import local_rotation
 from stages.geometry import superquadric as sq
 from stages.geometry.rasterize import fill_polygons
-from stages.refine import (Projector, corrected_pose, directions, nearest_directions, outline_distances,
-                           outline_polygon, plane_gap, robust_loss)
+from stages.refine import (Projector, corrected_pose, correction_record, directions, nearest_directions,
+                           outline_distances, outline_polygon, plane_gap, robust_loss)
 from stages.stage_options import option
 
 log = logging.getLogger("shapesil")
@@ -741,7 +741,12 @@ def _polish(best, masks, views, silhouettes, opt, refine_options, plane, info, c
                       "refine": rinfo}
     if not kept:
         return X, None
-    return Xp, (None if cams is None else [v.world_from_camera for v in seen])
+    if cams is None:
+        return Xp, None
+    # written with the parts (superquadric.json's fit.parts), as the one-part refinement writes its own: the
+    # cameras the union was judged from, for the report's outlines and a rerun
+    info["camera_corrections"] = {v.name: correction_record(c[:3], c[3:], v).to_json() for v, c in zip(views, cams)}
+    return Xp, [v.world_from_camera for v in seen]
 
 
 def _selection_rule(opt, forced):

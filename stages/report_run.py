@@ -16,9 +16,11 @@ from stages.report_inputs import evaluation_for, truth_params
 from stages.report_outline import parts_view_outline
 from stages.report_pictures import cloud_figure_png, draw_view, outline_colours, part_names, thumbnail, view_scene
 
-def corrected_view(view, fit):
-    """``view`` seen from the camera the refinement corrected it to (as the quality block judged it)."""
-    corr = (((fit or {}).get("refine") or {}).get("camera_corrections") or {}).get(view.name) or {}
+def corrected_view(view, fit, union=False):
+    """``view`` seen from the camera the refinement corrected it to (as the quality block judged it): the
+    one-part refinement's (fit.refine), or with ``union`` the parts' polish's (fit.parts; a file of a union
+    without them was judged from the given poses)."""
+    corr = (((fit or {}).get("parts" if union else "refine") or {}).get("camera_corrections") or {}).get(view.name) or {}
     T = corr.get("world_from_camera")
     if T is None:
         return view
@@ -89,10 +91,8 @@ def _view_pictures(inputs, out_dir, X, doc, names, grasps, resolution):
         if sil is None and img is None:
             inputs.notes.append(f"view {v.name!r} has neither image nor silhouette: left out")
             continue
-        judged = corrected_view(v, fit)  # the camera the quality block judged the view from
+        judged = corrected_view(v, fit, union=len(X) > 1)  # the camera the quality block judged the view from
         try:
-            if len(X) > 1:  # the quality block judged a union from the given poses (no corrections)
-                judged = v
             polys, part_of, agr = parts_view_outline(X, judged, sil, resolution)
             q_iou = ((doc.get("quality") or {}).get("view_iou") or {}).get(v.name)
             if q_iou is not None:  # one IoU per view: the number the confidence was computed from

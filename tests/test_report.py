@@ -594,6 +594,39 @@ def test_several_parts_each_in_its_colour_on_the_unions_outline(tmp_path):
     assert (out / "cloud.png").is_file()
 
 
+def test_a_unions_outlines_are_drawn_from_the_cameras_its_polish_corrected(tmp_path):
+    """The quality block judges a union through the cameras its polish corrected (fit.parts.camera_corrections);
+    the report draws its parts through the same cameras, not the given ones."""
+    from stages.refine import corrected_pose
+
+    obj = {"type": "union", "parts": [{"type": "superquadric", "params": sq.vector_to_params(x)} for x in MUG_PARTS]}
+    views = make_capture(tmp_path / "capture", dist=None, obj=obj, views=orthogonal_views(3.0, azimuth0_deg=20.0))
+    (tmp_path / "capture" / "truth.json").unlink()
+    vs = read_views(views)
+    turned = vs.views[1]
+    T = corrected_pose(turned.camera_from_world, np.radians([0.0, 1.5, 0.0]), np.zeros(3))   # 1.5 deg: ~8 px here
+    corrections = {turned.name: {"angle_deg": 1.5, "world_from_camera": T.tolist()}}
+    run = tmp_path / "run"
+    run.mkdir()
+    fit = {"views": "../capture/views.json", "parts": {"chosen": 2, "camera_corrections": corrections}}
+    write_json(run / "superquadric.json", superquadric_document(MUG_PARTS, fit=fit, labels=["body", "handle"]))
+    write_ply(run / "cloud.ply", np.concatenate([sq.mesh(x, resolution=40)[0] for x in MUG_PARTS]))
+    (tmp_path / "out").mkdir()
+    result = rp.build_run_report(rp.find_run_inputs(run), tmp_path / "out")
+    pic = result["pictures"][turned.name]
+    pts = drawn_pixels(tmp_path / "out" / "views" / f"{turned.name}.png", pic["window"], pic["colours"]["part 0 (body)"])
+    through = {name: np.concatenate(rp.projected_outline(MUG_PARTS[0], turned.camera, W)) for name, W in
+               (("corrected", T), ("given", turned.world_from_camera))}
+    d = {name: np.percentile(cKDTree(o).query(pts)[0], 50) for name, o in through.items()}
+    assert d["corrected"] < 1.0 < 5.0 < d["given"], d
+    # a view without a correction is drawn from its given pose
+    other = vs.views[0]
+    pts0 = drawn_pixels(tmp_path / "out" / "views" / f"{other.name}.png", result["pictures"][other.name]["window"],
+                        result["pictures"][other.name]["colours"]["part 0 (body)"])
+    own = np.concatenate(rp.projected_outline(MUG_PARTS[0], other.camera, other.world_from_camera))
+    assert np.percentile(cKDTree(own).query(pts0)[0], 50) < 1.0
+
+
 def test_a_failed_datasets_error_is_shown_beside_its_name():
     """The error sits in the status column, where the eye lands, not only in the last (off-screen) column."""
     entries = [{"row": {"name": "bad", "status": "failed", "error": "views.json: unknown key 'silhoutte'"},
