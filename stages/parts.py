@@ -85,6 +85,9 @@ class PartsOptions:
                                max=10_000, prefixed=True)
     restart_evals: int = option(20, "Parts: ... in solves of at most this many, each started afresh where the last "
                                 "ended, while they lower the cost.", min=1, max=10_000, prefixed=True)
+    screen_evals: int = option(20, "Parts: where two starts of a number of parts are tried, each is refined this many "
+                               "evaluations and only the one that agrees better with the silhouettes is refined in "
+                               "full (0: both in full).", min=0, max=10_000, prefixed=True)
 
     def count(self):
         """The forced number of parts, or None for auto."""
@@ -685,14 +688,42 @@ def grow_start(X_prev, hull):
     return np.vstack([X_prev, extra[None]])
 
 
-def _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, prune):
-    """Refine a start of K parts as a union; returns (parts, disagreement, BIC, refine info)."""
-    X, rinfo = refine_union(X0, silhouettes, opt, refine_options, plane)
+def _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, prune, evaluations=None):
+    """Refine a start of K parts as a union (``evaluations``: default the options'); returns (parts,
+    disagreement, BIC, refine info)."""
+    X, rinfo = refine_union(X0, silhouettes, opt, refine_options, plane, evaluations)
     if prune:
         X, e = prune_parts(X, masks, views, 0.25 * opt.gain_abs)
     else:
         e = disagreement(X, masks, views)
     return X, e, bic(outline_residuals(X, silhouettes), 11 * len(X)), rinfo
+
+
+def _best_start(starts, k, masks, views, silhouettes, opt, refine_options, plane, forced, tried):
+    """The better of the starts [(how, (K, 11) parts)] for k pieces, refined as a union: (disagreement, how,
+    parts, BIC); each is appended to ``tried``. Two starts are screened first: each refined
+    ``opt.screen_evals`` evaluations, then only the one whose silhouettes agree better is refined the rest
+    (of a cut and a grown start, the one ahead after a third of the solve was ahead at its end in
+    all but a few of the tuning scenes, where the two ended within a few thousandths)."""
+    full = opt.evaluations
+    if len(starts) > 1 and 0 < opt.screen_evals < full:
+        screened = []
+        for how, X0 in starts:
+            Xs, rinfo = refine_union(X0, silhouettes, opt, refine_options, plane, opt.screen_evals)
+            es = disagreement(Xs, masks, views) if np.all(np.isfinite(Xs)) else math.inf
+            screened.append((es, how, Xs, rinfo))
+        screened.sort(key=lambda c: c[0])
+        for es, how, Xs, rinfo in screened[1:]:
+            tried.append({"start": how, "pieces": k, "parts": len(Xs), "disagreement": es, "screened_out": True,
+                          "refine": rinfo})
+        es, how, Xs, first = screened[0]
+        starts, full = [(how, Xs)], full - int(first["evaluations"])
+    cands = []
+    for how, X0 in starts:
+        X, ek, bk, rinfo = _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, not forced, full)
+        cands.append((ek, how, X, bk))
+        tried.append({"start": how, "pieces": k, "parts": len(X), "disagreement": ek, "bic": bk, "refine": rinfo})
+    return min(cands, key=lambda c: c[0])
 
 
 def rule_step(best, cand, opt, forced, misses, fewer_slack=0.0):
@@ -819,21 +850,19 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
     for k in range(2, max_k + 1):
         if misses >= 2:  # two numbers of parts in a row that did not help: more will not either
             break
+        if not forced and best[1] < opt.gain_abs:
+            # more parts can no longer fall by the absolute margin; a later candidate could only replace the best
+            # by as many parts agreeing a few thousandths better (the tuning scenes), which the polish does too
+            break
         # a convex hull opened by the misfit: parts only where the hull is unexplained (a voxelised
         # ellipsoid fills under split_convexity of its hull, and its cut absorbed a segmentation error)
         starts = ([] if e1_opened else [("cut", partitions.get(k, jumps=not forced))])
         starts.append(("grow", grow_start(last, hull)))
-        cands = []
-        for how, start in starts:
-            if start is None:
-                continue
-            X0 = np.array([moment_superquadric(hull.centres(p)) for p in start]) if how == "cut" else start
-            X, ek, bk, rinfo = _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, not forced)
-            cands.append((ek, how, X, bk))
-            tried.append({"start": how, "pieces": k, "parts": len(X), "disagreement": ek, "bic": bk, "refine": rinfo})
-        if not cands:
+        starts = [(how, np.array([moment_superquadric(hull.centres(p)) for p in start]) if how == "cut" else start)
+                  for how, start in starts if start is not None]
+        if not starts:
             break
-        ek, how, X, bk = min(cands, key=lambda c: c[0])
+        ek, how, X, bk = _best_start(starts, k, masks, views, silhouettes, opt, refine_options, plane, forced, tried)
         last = X
         # pruned back to fewer parts: as well within a quarter of the absolute margin (the pruning's tolerance)
         best, misses = rule_step(best, (X, ek, bk), opt, forced, misses, fewer_slack=0.25 * opt.gain_abs)

@@ -271,7 +271,9 @@ def test_an_L_lying_on_the_table_is_fitted_to_the_views_then_kept_above_the_tabl
     (3 parts, the lowest 0.2-0.4 mm into the table): measured, exact silhouettes. On an AVX-512 machine the
     same code ended its one solve of the chosen union stalled at 0.881 (a bar 5 mm too tall and 2.5 mm into the
     table); polished in restarted solves, 0.992 (2 parts, every size within 0.5 mm); with the pieces' starts
-    round about their odd axis, 0.969 (2 parts meeting the views to 0.37 px RMS: what three views leave open)."""
+    round about their odd axis, 0.969 (2 parts meeting the views to 0.37 px RMS: what three views leave open).
+    With the two starts screened (the better one's solve begun afresh after 20 evaluations, as the polish's
+    are), 0.990: 2 parts at 0.25 px before the polish, which keeps them (0.25 px)."""
     from stages.refine import plane_gap
 
     s, t, w = 0.15, 0.04, 0.06
@@ -281,11 +283,19 @@ def test_an_L_lying_on_the_table_is_fitted_to_the_views_then_kept_above_the_tabl
     sc, vs, masks = capture(obj)
     res = reconstruct_viewset(vs, ReconstructOptions(support_plane=(0.0, 0.0, 1.0, 0.0)), masks=masks)
     lo, hi = res.points.min(axis=0) - 0.02, res.points.max(axis=0) + 0.02
-    assert len(res.parts) in (2, 3)
-    assert union_iou(res.parts, sc.solid, lo, hi) > 0.96
+    assert len(res.parts) == 2
+    assert union_iou(res.parts, sc.solid, lo, hi) > 0.98
     polish = res.parts_info["polish"]
-    assert polish["kept"] and polish["refine"]["robust_cost"] < 0.1 * polish["refine"]["robust_cost_before"]
-    assert polish["refine"]["solves"] >= 2 and polish["refine"]["rms_after_px"] < 0.5
+    assert polish["kept"] and polish["refine"]["rms_after_px"] < 0.4
+    # the cameras the union was judged from are written with the parts, as the one-part refinement writes its own
+    assert polish["cameras_corrected"]
+    cc = res.parts_info["camera_corrections"]
+    assert set(cc) == {v.name for v in vs.views}
+    for v in vs.views:
+        T = np.array(cc[v.name]["world_from_camera"])
+        turn = np.degrees(np.arccos(np.clip((np.trace(T[:3, :3].T @ v.world_from_camera[:3, :3]) - 1) / 2, -1, 1)))
+        assert abs(turn - cc[v.name]["angle_deg"]) < 1e-6 and cc[v.name]["angle_deg"] < 1.0
+        assert np.allclose(T[:3, 3] - v.world_from_camera[:3, 3], cc[v.name]["shift"], atol=1e-12)
     for x in res.parts:   # no part a millimetre into the table
         gap = plane_gap(np.r_[x[:5], 0, 0, 0, x[8:11]], sq.rotation(x), np.zeros((3, 3, 3)), np.array([0, 0, 1.0, 0]))
         assert gap[0] > -0.001
