@@ -241,24 +241,19 @@ def _filled_fraction(idx):
         vert = ext[h.vertices]
         # hull(centres) + a unit cube, a Minkowski sum with three unit segments (Steiner): its volume is
         # the hull's, plus the areas of its shadows along the three axes, plus its three extents, plus 1
-        # (a box a x b x c: (a+1)(b+1)(c+1)); three plane hulls instead of one of every vertex's corners
-        volume = h.volume + float(np.ptp(vert, axis=0).sum()) + 1.0
-        for drop in range(3):
-            volume += _shadow_area(np.delete(vert, drop, axis=1))
+        # (a box a x b x c: (a+1)(b+1)(c+1)). A convex solid's shadow along an axis is half the sum of its
+        # facets' areas times their normals' |component| along it: from the hull's own facets, not three
+        # more hulls (a third of the cuts' time)
+        tri = ext[h.simplices]
+        area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)   # twice each area
+        shadows = 0.25 * float(np.sum(area2[:, None] * np.abs(h.equations[:, :3])))
+        volume = h.volume + float(np.ptp(vert, axis=0).sum()) + 1.0 + shadows
     except QhullError:  # the centres are flat (one voxel thick): the corners still span a volume
         try:
             volume = ConvexHull((ext[:, None, :] + _CORNERS[None]).reshape(-1, 3)).volume
         except QhullError:
             return 1.0
     return float(min(1.0, len(idx) / volume))
-
-
-def _shadow_area(xy):
-    """Area of the convex hull of (M, 2) points (0 when they are collinear)."""
-    try:
-        return float(ConvexHull(xy).volume)
-    except QhullError:
-        return 0.0
 
 
 def _components(idx, shape, min_voxels):
