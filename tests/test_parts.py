@@ -352,6 +352,9 @@ def test_forced_counts_and_the_file(tmp_path):
     doc = json.loads((tmp_path / "out" / "superquadric.json").read_text())
     assert doc["format"] == "shapesil.superquadric/2" and len(doc["parts"]) == 2
     assert doc["fit"]["parts"]["chosen"] == 2 and "auto" in doc["fit"]["parts"]["rule"]
+    # two balls agree with the views to under --parts-gain-abs: no more parts could be kept, none were tried
+    tried = doc["fit"]["parts"]["tried"]
+    assert min(t["disagreement"] for t in tried) < 0.01 and max(t.get("pieces", 1) for t in tried) == 2
     assert len(json.loads(r.stdout)["parts"]) == 2
     assert doc["volume"] == pytest.approx(sc.solid.volume, rel=0.05)
     r = runner.invoke(cli, ["reconstruct", str(tmp_path / "cap"), "-o", str(tmp_path / "one"), "--parts", "1"])

@@ -1,3 +1,4 @@
+import cv2
 import numpy as np
 import pytest
 from simulated import capture
@@ -13,6 +14,7 @@ from stages.refine import (
     crack_points,
     directions,
     nearest_directions,
+    outline_distances,
     outline_polygon,
     prepare_view,
     refine,
@@ -127,6 +129,16 @@ def test_nearest_directions_find_the_nearest_edge_of_any_convex_outline():
     back[order] = q
     for g, (poly, p) in enumerate(zip(polys, pts)):
         assert np.allclose(back[G == g], nearest_directions(p, poly, u_poly)[1], rtol=0, atol=1e-14)
+    # the union's cheaper comparison of parts: the largest of a point's distances to its outline's edge lines,
+    # the exact signed distance inside and within 1 % of it outside (beside a vertex)
+    d_line = outline_distances(P, np.stack(polys), u_poly, group=G)
+    inside = np.array([cv2.pointPolygonTest(polys[g].astype(np.float32)[:, None], tuple(map(float, p)), False) > 0
+                       for g, p in zip(G, P)])
+    exact = np.linalg.norm(P - np.concatenate([_segments_nearest(p, poly) for poly, p in zip(polys, pts)]), axis=1)
+    exact = np.where(inside, -exact, exact)
+    assert inside.sum() > 500 and (~inside).sum() > 500
+    assert np.abs(d_line - exact)[inside].max() < 1e-12
+    assert np.all(d_line[~inside] <= exact[~inside] + 1e-12) and np.all(d_line[~inside] >= 0.99 * exact[~inside])
 
 
 def test_the_support_of_several_superquadrics_at_once_is_each_ones():
