@@ -85,8 +85,6 @@ class PartsOptions:
                                max=10_000, prefixed=True)
     restart_evals: int = option(20, "Parts: ... in solves of at most this many, each started afresh where the last "
                                 "ended, while they lower the cost.", min=1, max=10_000, prefixed=True)
-    candidate_cameras: bool = option(False, "Parts: every candidate union corrects the cameras' poses with its parts "
-                                     "(as the chosen one's polish does), and is judged through them.", prefixed=True)
     screen_evals: int = option(20, "Parts: where two starts of a number of parts are tried, each is refined this many "
                                "evaluations and only the one that agrees better with the silhouettes is refined in "
                                "full (0: both in full).", min=0, max=10_000, prefixed=True)
@@ -508,7 +506,7 @@ class UnionResiduals:
 
 
 def refine_union(X0, silhouettes, options=None, refine_options=None, plane=None, evaluations=None, restart=0,
-                 camera_sigma=None, cameras=None):
+                 camera_sigma=None):
     """Refine the (K, 11) parts ``X0`` jointly against ``silhouettes`` (refine.ViewSilhouette
     list). Returns ((K, 11) parts, info).
 
@@ -518,14 +516,12 @@ def refine_union(X0, silhouettes, options=None, refine_options=None, plane=None,
     minimum over parts and over each part's outline edges, and a long solve on it stalls with its
     trust region shrunk (an L on a table: union IoU 0.81 after 60 evaluations, then 0.99 after three
     restarted solves of 20). ``camera_sigma`` ((V,) rad, (V,) world units): every camera's pose is
-    corrected jointly under that Gaussian prior (``info["cameras"]``: (V, 6) turns, rad, and shifts), from
-    ``cameras`` ((V, 6), the same; default none)."""
+    corrected jointly under that Gaussian prior (``info["cameras"]``: (V, 6) turns, rad, and shifts)."""
     opt = options or PartsOptions()
     total = int(evaluations or opt.evaluations)
     X, chunk = np.atleast_2d(np.asarray(X0, float)), int(restart or total)
     used, first, info, solves = 0, None, None, 0
-    cams = None if camera_sigma is None else (np.zeros((len(silhouettes), 6)) if cameras is None else
-                                              np.asarray(cameras, float).reshape(-1, 6))
+    cams = None if camera_sigma is None else np.zeros((len(silhouettes), 6))
     while used < total:
         X_new, info = _union_solve(X, silhouettes, min(chunk, total - used), refine_options, plane,
                                    None if cams is None else (camera_sigma, cams))
@@ -687,58 +683,40 @@ def grow_start(X_prev, hull):
     return np.vstack([X_prev, extra[None]])
 
 
-def seen_through(views, silhouettes, cameras):
-    """(views, silhouettes) seen from their cameras corrected by ``cameras`` ((V, 6) turns, rad, camera frame,
-    and shifts, world; None: as given)."""
-    if cameras is None:
-        return views, silhouettes
-    poses = [corrected_pose(v.camera_from_world, c[:3], c[3:]) for v, c in zip(views, cameras)]
-    return ([replace(v, world_from_camera=T) for v, T in zip(views, poses)],
-            [replace(s, camera_from_world=np.linalg.inv(T)) for s, T in zip(silhouettes, poses)])
-
-
-def _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, prune, evaluations=None, cameras=None):
-    """Refine a start of K parts as a union (``evaluations``: default the options'; ``cameras``: (sigmas, start
-    (V, 6)) to correct the cameras with it); returns (parts, disagreement, BIC, refine info, cameras (V, 6) or
-    None), judged through the cameras it corrected."""
-    sigma, start = cameras or (None, None)
-    X, rinfo = refine_union(X0, silhouettes, opt, refine_options, plane, evaluations, camera_sigma=sigma,
-                            cameras=start)
-    cams = rinfo.pop("cameras", None)
-    seen, seen_sil = seen_through(views, silhouettes, cams)
+def _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, prune, evaluations=None):
+    """Refine a start of K parts as a union (``evaluations``: default the options'); returns (parts,
+    disagreement, BIC, refine info)."""
+    X, rinfo = refine_union(X0, silhouettes, opt, refine_options, plane, evaluations)
     if prune:
-        X, e = prune_parts(X, masks, seen, 0.25 * opt.gain_abs)
+        X, e = prune_parts(X, masks, views, 0.25 * opt.gain_abs)
     else:
-        e = disagreement(X, masks, seen)
-    return X, e, bic(outline_residuals(X, seen_sil), 11 * len(X)), rinfo, cams
+        e = disagreement(X, masks, views)
+    return X, e, bic(outline_residuals(X, silhouettes), 11 * len(X)), rinfo
 
 
-def _best_start(starts, k, masks, views, silhouettes, opt, refine_options, plane, forced, tried, camera_sigma=None):
+def _best_start(starts, k, masks, views, silhouettes, opt, refine_options, plane, forced, tried):
     """The better of the starts [(how, (K, 11) parts)] for k pieces, refined as a union: (disagreement, how,
-    parts, BIC, cameras); each is appended to ``tried``. Two starts are screened first: each refined
-    ``opt.screen_evals`` evaluations, then only the one whose silhouettes agree better is refined the rest.
-    ``camera_sigma``: each corrects the cameras with its parts (``opt.candidate_cameras``)."""
+    parts, BIC); each is appended to ``tried``. Two starts are screened first: each refined
+    ``opt.screen_evals`` evaluations, then only the one whose silhouettes agree better is refined the rest
+    (of a cut and a grown start, the one ahead after a third of the solve was ahead at its end in
+    all but a few of the tuning scenes, where the two ended within a few thousandths)."""
     full = opt.evaluations
-    cams = [None] * len(starts)
     if len(starts) > 1 and 0 < opt.screen_evals < full:
         screened = []
         for how, X0 in starts:
-            Xs, rinfo = refine_union(X0, silhouettes, opt, refine_options, plane, opt.screen_evals,
-                                     camera_sigma=camera_sigma)
-            c = rinfo.pop("cameras", None)
-            es = disagreement(Xs, masks, seen_through(views, silhouettes, c)[0]) if np.all(np.isfinite(Xs)) else math.inf
-            screened.append((es, how, Xs, rinfo, c))
+            Xs, rinfo = refine_union(X0, silhouettes, opt, refine_options, plane, opt.screen_evals)
+            es = disagreement(Xs, masks, views) if np.all(np.isfinite(Xs)) else math.inf
+            screened.append((es, how, Xs, rinfo))
         screened.sort(key=lambda c: c[0])
-        for es, how, Xs, rinfo, _ in screened[1:]:
+        for es, how, Xs, rinfo in screened[1:]:
             tried.append({"start": how, "pieces": k, "parts": len(Xs), "disagreement": es, "screened_out": True,
                           "refine": rinfo})
-        es, how, Xs, first, c = screened[0]
-        starts, full, cams = [(how, Xs)], full - int(first["evaluations"]), [c]
+        es, how, Xs, first = screened[0]
+        starts, full = [(how, Xs)], full - int(first["evaluations"])
     cands = []
-    for (how, X0), c in zip(starts, cams):
-        X, ek, bk, rinfo, c = _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, not forced, full,
-                                         None if camera_sigma is None else (camera_sigma, c))
-        cands.append((ek, how, X, bk, c))
+    for how, X0 in starts:
+        X, ek, bk, rinfo = _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, not forced, full)
+        cands.append((ek, how, X, bk))
         tried.append({"start": how, "pieces": k, "parts": len(X), "disagreement": ek, "bic": bk, "refine": rinfo})
     return min(cands, key=lambda c: c[0])
 
@@ -751,7 +729,7 @@ def rule_step(best, cand, opt, forced, misses, fewer_slack=0.0):
     agree as well (within ``fewer_slack``) win, as many that agree better win, more parts win
     only when the disagreement falls by ``opt.gain`` of its value and by ``opt.gain_abs`` and
     the BIC prefers them; ``misses`` counts the steps since more parts last helped."""
-    X, ek, bk = cand[:3]
+    X, ek, bk = cand
     if forced:
         return (cand if len(X) == forced else best), misses
     if len(X) < len(best[0]) and ek <= best[1] + fewer_slack:
@@ -775,10 +753,12 @@ def _polish(best, masks, views, silhouettes, opt, refine_options, plane, info, c
     if len(X) < 2 or opt.polish_evals <= 0:
         return X, None
     Xp, rinfo = refine_union(X, silhouettes, opt, refine_options, plane, opt.polish_evals, opt.restart_evals,
-                             camera_sigma, best[3] if len(best) > 3 else None)
+                             camera_sigma)
     cams = rinfo.pop("cameras", None)
-    seen = seen_through(views, silhouettes, cams)[0]
+    seen = views
     if cams is not None:
+        seen = [replace(v, world_from_camera=corrected_pose(v.camera_from_world, c[:3], c[3:])) for v, c in
+                zip(views, cams)]
         rinfo["camera_turn_deg"] = [float(np.degrees(np.linalg.norm(c[:3]))) for c in cams]
         rinfo["camera_shift"] = [float(np.linalg.norm(c[3:])) for c in cams]
     ep = disagreement(Xp, masks, seen) if np.all(np.isfinite(Xp)) else math.inf
@@ -832,7 +812,7 @@ def parts_gate(points, options=None):
 
 
 def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_options=None, plane=None,
-                 concavity=None, camera_sigma=None, one_part_cameras=None):
+                 concavity=None, camera_sigma=None):
     """The parts that describe the object: from the one-part answer ``x1`` (11,), the carved
     cloud (N, 3), the silhouettes (masks, views; and their refinement form). For each number
     of parts K two starts are refined (the hull cut into K convex pieces, and the best K - 1
@@ -860,11 +840,6 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
     partitions = HullPartitions(hull, max_k, 1.01 if forced else opt.split_convexity)
     e1 = disagreement(one, masks, views) if e1 is None else e1
     best = (one, e1, bic(outline_residuals(one, silhouettes), 11))
-    if opt.candidate_cameras and camera_sigma is not None and one_part_cameras is not None:
-        # the unions are judged through the cameras each corrected: one part through those its refinement did
-        seen, seen_sil = seen_through(views, silhouettes, one_part_cameras)
-        e1 = disagreement(one, masks, seen)
-        best = (one, e1, bic(outline_residuals(one, seen_sil), 11), np.asarray(one_part_cameras, float))
     tried = [{"parts": 1, "disagreement": e1, "bic": best[2]}]
     last, misses = one, 0
     for k in range(2, max_k + 1):
@@ -882,11 +857,10 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
                   for how, start in starts if start is not None]
         if not starts:
             break
-        ek, how, X, bk, cams = _best_start(starts, k, masks, views, silhouettes, opt, refine_options, plane, forced,
-                                           tried, camera_sigma if opt.candidate_cameras else None)
+        ek, how, X, bk = _best_start(starts, k, masks, views, silhouettes, opt, refine_options, plane, forced, tried)
         last = X
         # pruned back to fewer parts: as well within a quarter of the absolute margin (the pruning's tolerance)
-        best, misses = rule_step(best, (X, ek, bk, cams), opt, forced, misses, fewer_slack=0.25 * opt.gain_abs)
+        best, misses = rule_step(best, (X, ek, bk), opt, forced, misses, fewer_slack=0.25 * opt.gain_abs)
     if forced and len(best[0]) != forced:
         raise ShapesilError(f"--parts {forced}: found no start of {forced} parts in the visual hull "
                             f"(tried up to {max((t['parts'] for t in tried), default=1)})")

@@ -171,8 +171,7 @@ def refine_on_views(x_thesis, masks, views, opt, plane=None, calibration=None, p
         if gate.asked:
             t0 = time.perf_counter()
             decision = choose_parts(_canonical(x1, plane), points, masks, views, silhouettes, opt.parts, opt.refine,
-                                    plane, concavity=gate.concavity, camera_sigma=_camera_sigma(refine_info, views),
-                                    one_part_cameras=_camera_turns(refine_info, views))
+                                    plane, concavity=gate.concavity, camera_sigma=_camera_sigma(refine_info, views))
             parts_info = decision.info
             t["parts"] = time.perf_counter() - t0
             if len(decision.parts) > 1:
@@ -213,14 +212,6 @@ def _camera_sigma(refine_info, views):
     if not prior or any(v.name not in prior for v in views):
         return None
     return (np.radians([prior[v.name].rotation_deg for v in views]), np.array([prior[v.name].shift for v in views]))
-
-
-def _camera_turns(refine_info, views):
-    """(V, 6) the one-part refinement's correction of every camera (turn, rad, camera frame; shift, world), or None."""
-    corr = refine_info.camera_corrections if refine_info is not None else None
-    if not corr or any(v.name not in corr for v in views):
-        return None
-    return np.array([np.r_[corr[v.name].rotation_vector, corr[v.name].shift] for v in views], float)
 
 
 def _cloud_radius(points):
