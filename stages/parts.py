@@ -85,9 +85,6 @@ class PartsOptions:
                                max=10_000, prefixed=True)
     restart_evals: int = option(20, "Parts: ... in solves of at most this many, each started afresh where the last "
                                 "ended, while they lower the cost.", min=1, max=10_000, prefixed=True)
-    screen_evals: int = option(20, "Parts: where two starts of a number of parts are tried, each is refined this many "
-                               "evaluations and only the one that agrees better with the silhouettes is refined in "
-                               "full (0: both in full).", min=0, max=10_000, prefixed=True)
 
     def count(self):
         """The forced number of parts, or None for auto."""
@@ -683,10 +680,9 @@ def grow_start(X_prev, hull):
     return np.vstack([X_prev, extra[None]])
 
 
-def _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, prune, evaluations=None):
-    """Refine a start of K parts as a union (``evaluations``: default the options'); returns (parts,
-    disagreement, BIC, refine info)."""
-    X, rinfo = refine_union(X0, silhouettes, opt, refine_options, plane, evaluations)
+def _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, prune):
+    """Refine a start of K parts as a union; returns (parts, disagreement, BIC, refine info)."""
+    X, rinfo = refine_union(X0, silhouettes, opt, refine_options, plane)
     if prune:
         X, e = prune_parts(X, masks, views, 0.25 * opt.gain_abs)
     else:
@@ -695,27 +691,13 @@ def _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, prune,
 
 
 def _best_start(starts, k, masks, views, silhouettes, opt, refine_options, plane, forced, tried):
-    """The better of the starts [(how, (K, 11) parts)] for k pieces, refined as a union: (disagreement, how,
-    parts, BIC); each is appended to ``tried``. Two starts are screened first: each refined
-    ``opt.screen_evals`` evaluations, then only the one whose silhouettes agree better is refined the rest
-    (of a cut and a grown start, the one ahead after a third of the solve was ahead at its end in
-    all but a few of the tuning scenes, where the two ended within a few thousandths)."""
-    full = opt.evaluations
-    if len(starts) > 1 and 0 < opt.screen_evals < full:
-        screened = []
-        for how, X0 in starts:
-            Xs, rinfo = refine_union(X0, silhouettes, opt, refine_options, plane, opt.screen_evals)
-            es = disagreement(Xs, masks, views) if np.all(np.isfinite(Xs)) else math.inf
-            screened.append((es, how, Xs, rinfo))
-        screened.sort(key=lambda c: c[0])
-        for es, how, Xs, rinfo in screened[1:]:
-            tried.append({"start": how, "pieces": k, "parts": len(Xs), "disagreement": es, "screened_out": True,
-                          "refine": rinfo})
-        es, how, Xs, first = screened[0]
-        starts, full = [(how, Xs)], full - int(first["evaluations"])
+    """The better of the starts [(how, (K, 11) parts)] for k pieces, each refined as a union and appended to
+    ``tried``: (disagreement, how, parts, BIC). (Screening them, each refined a third of its evaluations and
+    only the better one the rest, was tried: 7 % less CPU, 0.010 less union IoU with exact silhouettes on
+    the tuning seeds; a grown start behind after a third of its solve can end ahead.)"""
     cands = []
     for how, X0 in starts:
-        X, ek, bk, rinfo = _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, not forced, full)
+        X, ek, bk, rinfo = _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, not forced)
         cands.append((ek, how, X, bk))
         tried.append({"start": how, "pieces": k, "parts": len(X), "disagreement": ek, "bic": bk, "refine": rinfo})
     return min(cands, key=lambda c: c[0])
