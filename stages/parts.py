@@ -52,7 +52,7 @@ from stages.fit import local_rotation
 from stages.geometry import superquadric as sq
 from stages.geometry.rasterize import fill_polygons
 from stages.refine import (Projector, corrected_pose, correction_record, directions, nearest_directions,
-                           outline_distances, outline_polygon, plane_gap, robust_loss)
+                           outline_distances, outline_polygon, plane_gaps, robust_loss)
 from stages.stage_options import option
 
 log = logging.getLogger("shapesil")
@@ -485,18 +485,13 @@ class UnionResiduals:
             Jp[np.arange(6 * V), 11 * K + np.arange(6 * V)] = wts
             J = np.vstack([J, Jp])
         if self.plane is not None:  # no part below the table: a hinge on each part's gap
-            extra_r, extra_J = [], []
             w = TABLE_HINGE * math.sqrt(n)
-            for j in range(self.K):
-                R, dR = rots[j]
-                g, dg = plane_gap(th[j], R, dR, self.plane)
-                row = np.zeros(J.shape[1])
-                if g < 0:
-                    row[11 * j:11 * j + 11] = w * dg
-                extra_r.append(w * min(g, 0.0))
-                extra_J.append(row)
-            r = np.concatenate([r, extra_r])
-            J = np.vstack([J, extra_J])
+            g, dg = plane_gaps(th, Rs, dRs, self.plane)
+            rows = np.zeros((K, J.shape[1]))
+            for j in np.flatnonzero(g < 0):
+                rows[j, 11 * j:11 * j + 11] = w * dg[j]
+            r = np.concatenate([r, w * np.minimum(g, 0.0)])
+            J = np.vstack([J, rows])
         J = np.nan_to_num(J, nan=0.0, posinf=0.0, neginf=0.0)
         self.cache = (theta.copy(), r, J)
         return (r, J) if jac else r

@@ -680,6 +680,20 @@ def plane_gap(theta, R, dR, plane):
     return g, grad
 
 
+def plane_gaps(theta, R, dR, plane):
+    """``plane_gap`` of K superquadrics at once: theta (K, 11), R (K, 3, 3), dR (K, 3, 3, 3) (each one's
+    three rotation derivatives); returns the gaps (K,) and their gradients (K, 11)."""
+    n, d = plane[:3], float(plane[3])
+    a, e, t = theta[:, 0:3], np.clip(theta[:, 3:5], 1e-3, 1.999), theta[:, 8:11]
+    h, X, da, de = support_with_grad(np.einsum("kji,j->ki", R, n), a, e)
+    grad = np.empty((len(theta), 11))
+    grad[:, 0:3] = -da
+    grad[:, 3:5] = -de
+    grad[:, 5:8] = -np.einsum("ka,kiba,b->ki", X, dR, n)
+    grad[:, 8:11] = n
+    return t @ n + d - h, grad
+
+
 def extent_along(theta, R, dR, w):
     """Half-extent of the superquadric along unit direction ``w`` (its support about its
     centre) and the gradient (11,) in theta."""

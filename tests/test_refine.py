@@ -458,3 +458,21 @@ def test_given_silhouettes_are_retried_sooner_unless_the_options_say():
     assert (given.retry_px, given.retry_tail_px, given.retry_done_px) == (0.2, 1.0, 0.1)
     mine = RefineOptions(retry_px=0.7, retry_done_px=0.0).for_silhouettes(True)
     assert (mine.retry_px, mine.retry_tail_px, mine.retry_done_px) == (0.7, 1.0, 0.0)
+
+
+def test_plane_gaps_of_several_superquadrics_are_each_ones_plane_gap():
+    """The union's table hinge asks for every part's gap at once: the same gaps and gradients as one at a time."""
+    from stages.refine import plane_gap, plane_gaps
+
+    rng = np.random.default_rng(5)
+    plane = np.array([0.1, -0.2, 0.97, 0.03])
+    plane[:3] /= np.linalg.norm(plane[:3])
+    th = np.column_stack([rng.uniform(0.02, 0.2, (6, 3)), rng.uniform(0.05, 1.9, (6, 2)), rng.normal(0, 0.3, (6, 3)),
+                          rng.normal(0, 0.1, (6, 3))])
+    rots = [local_rotation(zyz_to_matrix(*rng.uniform(-np.pi, np.pi, 3)), t[5:8]) for t in th]
+    R = np.stack([r for r, _ in rots])
+    dR = np.stack([np.stack(d) for _, d in rots])
+    g, grad = plane_gaps(th, R, dR, plane)
+    for j, (Rj, dRj) in enumerate(rots):
+        gj, gradj = plane_gap(th[j], Rj, dRj, plane)
+        assert abs(g[j] - gj) < 1e-15 and np.allclose(grad[j], gradj, rtol=0, atol=1e-14)
