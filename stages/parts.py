@@ -79,7 +79,7 @@ class PartsOptions:
     gain: float = option(0.3, "Parts: more parts are kept only when the silhouettes' disagreement (1 - IoU, mean "
                          "over views) falls by this fraction of its value ...", min=0.0, max=1.0, prefixed=True)
     gain_abs: float = option(0.01, "Parts: ... and by at least this much.", min=0.0, max=1.0, prefixed=True)
-    evaluations: int = option(40, "Parts: evaluations of the joint refinement of each candidate.", min=1,
+    evaluations: int = option(60, "Parts: evaluations of the joint refinement of each candidate.", min=1,
                               max=10_000, prefixed=True)
     polish_evals: int = option(60, "Parts: evaluations refining the chosen parts further (0: none) ...", min=0,
                                max=10_000, prefixed=True)
