@@ -36,7 +36,8 @@ Seeds: :data:`TUNING_SEEDS` may be looked at while tuning the multi-part method;
 :data:`HELD_OUT_SEEDS` are for the published figures only (bench/parts_seeds.md);
 :data:`FIRST_HELD_OUT_SEEDS` gave the figures of 2026-12-20 and were looked at after
 them, :data:`SECOND_HELD_OUT_SEEDS` those of session 23's method before the union's
-camera corrections: tuning seeds now.
+camera corrections: tuning seeds now; :data:`THIRD_HELD_OUT_SEEDS` those of session 23's
+final method, then of session 24's beside them: spent.
 """
 
 from __future__ import annotations
@@ -57,9 +58,10 @@ PLACEMENTS = ("table", "air")
 CONDITIONS = ("ideal", "realistic")
 VIEW_COUNTS = (3, 5)
 TUNING_SEEDS = tuple(range(0, 16))
-HELD_OUT_SEEDS = tuple(range(450, 498))
+HELD_OUT_SEEDS = tuple(range(500, 548))
 FIRST_HELD_OUT_SEEDS = tuple(range(300, 348))
 SECOND_HELD_OUT_SEEDS = tuple(range(350, 398))
+THIRD_HELD_OUT_SEEDS = tuple(range(450, 498))
 SIZE_RANGE_M = (0.08, 0.30)          # the object's largest dimension
 TABLE_PLANE = (0.0, 0.0, 1.0, 0.0)   # the table z = 0, object above it
 SEED_BASE = 70_000                   # this suite's random streams, apart from the realistic suite's
