@@ -50,6 +50,7 @@ from scipy.spatial import ConvexHull, QhullError
 from stages.errors import ShapesilError
 from stages.fit import local_rotation
 from stages.geometry import superquadric as sq
+from stages.geometry.outline import in_front
 from stages.geometry.rasterize import fill_polygons
 from stages.refine import (Projector, corrected_pose, correction_record, directions, nearest_directions,
                            outline_distances, outline_polygon, plane_gaps, robust_loss)
@@ -633,12 +634,39 @@ def outline_residuals(X, silhouettes, plane=None):
     return model(th)[:model.n_data]
 
 
-def prune_parts(X, masks, views, tolerance, small=0.1):
-    """Drop parts the silhouettes do not need: a part under ``small`` of the union's volume
-    (a ghost of the visual hull that the refinement shrank, or one hidden inside another)
-    whose removal changes the disagreement by less than ``tolerance``. Returns (parts, their
-    disagreement)."""
+def seen_parts(X, views):
+    """(K,) bool: each part is in front of every camera and its outline reaches into at least one image.
+    A part the views cannot see has no outline to meet the silhouettes and nothing in the residuals pulls
+    it back: a bottle's fourth part, 33 cm across, drifted behind the five cameras (held-out seed 537,
+    exact silhouettes, on the table: the views agreed to 0.998 and the union IoU was 0.09)."""
+    seen = []
+    for x in np.atleast_2d(X):
+        ok = all(in_front(x, v.camera_from_world) for v in views)
+        if ok:
+            boxes = []
+            for v in views:
+                p = outline_polygon(x, v.camera, v.world_from_camera, 32)
+                p = p[np.isfinite(p).all(axis=1)]
+                boxes.append(len(p) > 0 and p[:, 0].max() >= 0 and p[:, 1].max() >= 0
+                             and p[:, 0].min() <= v.camera.width and p[:, 1].min() <= v.camera.height)
+            ok = any(boxes)
+        seen.append(ok)
+    return np.array(seen, bool)
+
+
+def drop_unseen(X, views):
+    """The parts of ``X`` (K, 11) that ``seen_parts``, or all of them if it sees none."""
     X = np.atleast_2d(X)
+    seen = seen_parts(X, views)
+    return X[seen] if seen.any() else X
+
+
+def prune_parts(X, masks, views, tolerance, small=0.1):
+    """Drop parts the silhouettes do not need: a part no view sees (``seen_parts``), and a part under
+    ``small`` of the union's volume (a ghost of the visual hull that the refinement shrank, or one hidden
+    inside another) whose removal changes the disagreement by less than ``tolerance``. Returns (parts,
+    their disagreement)."""
+    X = drop_unseen(X, views)
     e = disagreement(X, masks, views)
     vols = np.array([sq.volume_of(x) for x in X])
     keep = list(range(len(X)))
@@ -736,6 +764,8 @@ def _polish(best, masks, views, silhouettes, opt, refine_options, plane, info, c
     if cams is not None:
         seen = [replace(v, world_from_camera=corrected_pose(v.camera_from_world, c[:3], c[3:])) for v, c in
                 zip(views, cams)]
+    if np.all(np.isfinite(Xp)):
+        Xp = drop_unseen(Xp, seen)   # a part may drift out of sight in the polish too
         rinfo["camera_turn_deg"] = [float(np.degrees(np.linalg.norm(c[:3]))) for c in cams]
         rinfo["camera_shift"] = [float(np.linalg.norm(c[3:])) for c in cams]
     ep = disagreement(Xp, masks, seen) if np.all(np.isfinite(Xp)) else math.inf

@@ -153,6 +153,25 @@ def test_a_pieces_start_is_round_about_its_odd_axis():
         assert x[2] == pytest.approx(half[odd], rel=0.35)
 
 
+def test_a_part_no_view_sees_is_dropped():
+    """A part behind a camera, or in front of all but outside every image, has no outline on the silhouettes:
+    the pruning drops it (a bottle's part 33 cm across had drifted behind five cameras, the views agreeing to
+    0.998 at union IoU 0.09), and never the last part."""
+    from stages.parts import disagreement, prune_parts, seen_parts
+
+    sc, vs, masks = capture(L_shape())
+    X = np.array([[0.075, 0.02, 0.02, 0.3, 0.3, 0, 0, 0, 0, 0, 0.02],
+                  [0.02, 0.02, 0.075, 0.3, 0.3, 0, 0, 0, 0.055, 0, 0.075]])
+    cam = vs.views[0].world_from_camera[:3, 3]
+    behind = np.r_[0.3, 0.2, 0.06, 0.5, 1.0, 0, 0, 0, cam + 0.1 * (cam / np.linalg.norm(cam))]   # past camera 0
+    aside = np.r_[0.03, 0.03, 0.03, 0.5, 1.0, 0, 0, 0, 0.0, 0.0, -3.0]        # far below, outside every view
+    assert seen_parts(X, vs.views).all()
+    assert list(seen_parts(np.vstack([X, behind, aside]), vs.views)) == [True, True, False, False]
+    kept, e = prune_parts(np.vstack([X, behind, aside]), masks, vs.views, 0.0025)
+    assert np.array_equal(kept, X) and e == disagreement(X, masks, vs.views)
+    assert np.array_equal(prune_parts(behind[None], masks, vs.views, 0.0025)[0], behind[None])   # the last stays
+
+
 def test_union_view_iou_counts_as_on_the_whole_image():
     """The model selection's view IoU counts inside the box around outline and silhouette: the same count
     as filling the whole 1280x960 view, also for an outline partly off the image or not on it at all."""

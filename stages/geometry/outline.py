@@ -207,11 +207,18 @@ def superquadric_outline(x, camera, world_from_camera, resolution=128, k=OUTLINE
     return mask_outlines(mask), mask
 
 
-def _check_in_front(x, camera_from_world):
-    """ShapesilError unless convex ``x`` lies entirely in front of the camera (its nearest point along
-    the optical axis, from the support function, at depth > 0)."""
-    z = np.asarray(camera_from_world, float)[2, :3]
+def in_front(x, camera_from_world):
+    """Whether convex ``x`` (11,) lies entirely in front of the camera: its nearest point along the optical
+    axis (from the support function) at depth > 0."""
+    x = np.asarray(x, float)
+    camera_from_world = np.asarray(camera_from_world, float)
+    z = camera_from_world[2, :3]
     centre_depth = float(z @ x[8:11] + camera_from_world[2, 3])
-    reach, _ = support_point_local((-z @ sq.rotation(x))[None], x[0:3], x[3:5])
-    if centre_depth - float(reach[0]) <= 1e-9 * max(1.0, abs(centre_depth) + float(np.max(x[0:3]))):
+    reach, _ = support_point_local((-z @ sq.rotation(x))[None], x[0:3], np.minimum(x[3:5], CONVEX_E_MAX))
+    return bool(centre_depth - float(reach[0]) > 1e-9 * max(1.0, abs(centre_depth) + float(np.max(x[0:3]))))
+
+
+def _check_in_front(x, camera_from_world):
+    """ShapesilError unless convex ``x`` lies entirely in front of the camera (``in_front``)."""
+    if not in_front(x, camera_from_world):
         raise ShapesilError("the superquadric is not entirely in front of the camera")
