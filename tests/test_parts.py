@@ -347,7 +347,7 @@ def test_an_L_lying_on_the_table_is_fitted_to_the_views_then_kept_above_the_tabl
 SUITE_TEST_SEEDS = tuple(range(900, 908))
 # measured (2026-12-24): ideal mean 0.941, min 0.758 (the stool, 3 of 4 parts); realistic mean 0.904, min 0.736
 # (the stool; 0.867 before the union's polish corrected the cameras); every one of the 16 several parts, none
-# confident and wrong
+# confident and wrong; session 24's faster method gave the same four figures
 IDEAL_MEAN, IDEAL_MIN, REAL_MEAN, REAL_MIN = 0.93, 0.74, 0.89, 0.72
 
 
