@@ -234,6 +234,7 @@ def quality_block(x, masks, views, poses=None, refine_info=None):
         "view_coverage": coverage,
         "weakest_direction": weak_dir.tolist(),
         "features": features,
+        "parts": len(as_parts(x)),
         "confidence": confidence_from(features) if len(as_parts(x)) == 1 else min(confidence_from(features),
                                                                                    MULTI_PART_CAP),
         "meaning": MEANING if len(as_parts(x)) == 1 else MEANING + MULTI_PART_MEANING,
@@ -255,14 +256,25 @@ def quality_warnings(q):
         out.append(f"only two views: depth along ({d}) is weakly constrained and a round cross-section looks like a "
                    "square one; add a third view")
     if q["confidence"] < WARN_BELOW:
-        rec = q.get("view_recall") or {}
-        low = min(rec, key=rec.get) if rec else q["worst_view"]
-        if rec and rec[low] < 0.97:
-            why = (f"the silhouette of view {low!r} holds {100 * (1 - rec[low]):.0f}% more than the superquadric explains: "
-                   "the object may not be a single superquadric (an L, two parts, a handle), or the segmentation "
-                   "merged something into it")
-        else:
-            why = (f"view {q['worst_view']!r} agrees with the superquadric only at IoU {q['worst_view_iou']:.3f}; "
-                   "the object may not be a single superquadric (or its silhouette is wrong)")
-        out.append(f"low confidence {q['confidence']:.2f} (the estimated chance that the IoU is 0.9 or better): {why}")
+        out.append(f"low confidence {q['confidence']:.2f} (the estimated chance that the IoU is 0.9 or better): "
+                   f"{_low_confidence_reason(q)}")
     return out
+
+
+def _low_confidence_reason(q):
+    """Why a quality block's confidence is low, in the words of one superquadric or of several parts."""
+    n = int(q.get("parts", 1))
+    rec = q.get("view_recall") or {}
+    low = min(rec, key=rec.get) if rec else q["worst_view"]
+    if n > 1 and q["confidence"] >= MULTI_PART_CAP - 1e-12:
+        return (f"{n} parts: a union's confidence is capped at {MULTI_PART_CAP} until the model is calibrated on "
+                f"unions (the views agree with it to IoU {q['worst_view_iou']:.3f} at worst); look at the parts in "
+                "the report")
+    if rec and rec[low] < 0.97:
+        what = "the parts explain: a part may be missing" if n > 1 else (
+            "the superquadric explains: the object may not be a single superquadric (an L, two parts, a handle)")
+        return (f"the silhouette of view {low!r} holds {100 * (1 - rec[low]):.0f}% more than {what}, or the "
+                "segmentation merged something into it")
+    what = (f"the {n} parts only at IoU {q['worst_view_iou']:.3f}; a part may be missing or misplaced" if n > 1 else
+            f"the superquadric only at IoU {q['worst_view_iou']:.3f}; the object may not be a single superquadric")
+    return f"view {q['worst_view']!r} agrees with {what} (or its silhouette is wrong)"

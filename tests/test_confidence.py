@@ -52,7 +52,10 @@ def test_objects_no_superquadric_describes_score_clearly_lower_and_warn(results)
         r = results[name]
         print(f"\n{name}: confidence {r.quality['confidence']:.2f}, worst view IoU {r.quality['worst_view_iou']:.3f} (box {box:.2f})")
         assert r.quality["confidence"] < 0.5 <= box - 0.4
-        assert any("low confidence" in w and "not be a single superquadric" in w for w in r.warnings)
+        # found as several parts (issue 19): the warning says the union's confidence is capped, not that the
+        # object may not be a single superquadric
+        assert len(r.parts) > 1 and r.quality["parts"] == len(r.parts)
+        assert any("low confidence" in w and "a union's confidence is capped" in w for w in r.warnings), r.warnings
 
 
 def test_two_parts_apart_in_every_view_are_two_objects_one_taken_and_said(results):
@@ -274,3 +277,26 @@ def test_the_several_part_fit_recovers_a_known_calibration():
     f = {"worst_recall": 0.97, "second_worst_view_iou": 0.95, "camera_correction_ratio": 0.5, "views": 3,
          "view_coverage": 1.0, "position_spread": 0.0}
     assert math.isclose(1 / (1 + math.exp(-cf.logit_from(f))), cf.confidence_from(f), rel_tol=1e-12)
+
+
+def test_a_unions_low_confidence_is_said_in_the_words_of_parts():
+    """A union's confidence is capped at MULTI_PART_CAP: the warning says so (it said "the object may not be a
+    single superquadric" of a three-part L whose views agreed to 0.988); below the cap, its reasons name parts."""
+    from stages.confidence import quality_warnings
+
+    def block(conf, parts, recall=0.995, iou=0.988):
+        return {"confidence": conf, "parts": parts, "view_recall": {"a": 0.999, "b": recall},
+                "worst_view": "b", "worst_view_iou": iou, "view_coverage": 0.95,
+                "view_iou": {"a": 0.99, "b": iou, "c": 0.99},
+                "weakest_direction": [0.0, 0.0, 1.0]}
+
+    capped = quality_warnings(block(MULTI_PART_CAP, 3))
+    assert len(capped) == 1 and f"3 parts: a union's confidence is capped at {MULTI_PART_CAP}" in capped[0]
+    assert "0.988" in capped[0] and "single superquadric" not in capped[0]
+    missing = quality_warnings(block(0.2, 2, recall=0.9))[0]
+    assert "view 'b' holds 10% more than the parts explain: a part may be missing" in missing
+    misplaced = quality_warnings(block(0.2, 2, iou=0.8))[0]
+    assert "agrees with the 2 parts only at IoU 0.800; a part may be missing or misplaced" in misplaced
+    one = quality_warnings(block(0.2, 1, iou=0.8))[0]                  # one superquadric: as before
+    assert "agrees with the superquadric only at IoU 0.800; the object may not be a single superquadric" in one
+    assert "may not be a single superquadric (an L" in quality_warnings(block(0.2, 1, recall=0.9))[0]
