@@ -639,19 +639,16 @@ def seen_parts(X, views):
     A part the views cannot see has no outline to meet the silhouettes and nothing in the residuals pulls
     it back: a bottle's fourth part, 33 cm across, drifted behind the five cameras (held-out seed 537,
     exact silhouettes, on the table: the views agreed to 0.998 and the union IoU was 0.09)."""
-    seen = []
-    for x in np.atleast_2d(X):
-        ok = all(in_front(x, v.camera_from_world) for v in views)
-        if ok:
-            boxes = []
-            for v in views:
-                p = outline_polygon(x, v.camera, v.world_from_camera, 32)
-                p = p[np.isfinite(p).all(axis=1)]
-                boxes.append(len(p) > 0 and p[:, 0].max() >= 0 and p[:, 1].max() >= 0
-                             and p[:, 0].min() <= v.camera.width and p[:, 1].min() <= v.camera.height)
-            ok = any(boxes)
-        seen.append(ok)
-    return np.array(seen, bool)
+    return np.array([all(in_front(x, v.camera_from_world) for v in views) and any(_reaches_image(x, v) for v in views)
+                     for x in np.atleast_2d(X)], bool)
+
+
+def _reaches_image(x, view):
+    """Whether the box around part ``x``'s outline (32 touching points) overlaps ``view``'s image."""
+    p = outline_polygon(x, view.camera, view.world_from_camera, 32)
+    p = p[np.isfinite(p).all(axis=1)]
+    return bool(len(p)) and p[:, 0].max() >= 0 and p[:, 1].max() >= 0 and p[:, 0].min() <= view.camera.width \
+        and p[:, 1].min() <= view.camera.height
 
 
 def drop_unseen(X, views):

@@ -539,9 +539,9 @@ def _line_distances(points, a, normal, g=None):
 def outline_distances(points, poly, u_poly, group=None):
     """(P,) the signed distance of each point to its convex outline (``nearest_directions``' arguments) as
     the largest of its distances to the edges' lines: exact inside and where the nearest point is on an
-    edge, within 1 % of it beside a vertex (48 directions: neighbouring edges' normals 15 deg apart at most); NaN where the outline is lost. What
-    ``parts.UnionResiduals`` asks of every part to find the one nearest each point, before the exact
-    nearest point on that part's outline only."""
+    edge, within 1 % of it beside a vertex (48 directions: neighbouring edges' normals 15 deg apart at most);
+    NaN where the outline is lost. What ``parts.UnionResiduals`` asks of every part to find the one nearest
+    each point, before the exact nearest point on that part's outline only."""
     a = poly if poly.ndim == 3 else poly[None]
     _, _, normal = _edges(a, u_poly)
     return _line_distances(points, a, normal, None if group is None else np.asarray(group)).max(axis=1)
