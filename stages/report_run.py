@@ -20,7 +20,8 @@ def corrected_view(view, fit, union=False):
     """``view`` seen from the camera the refinement corrected it to (as the quality block judged it): the
     one-part refinement's (fit.refine), or with ``union`` the parts' polish's (fit.parts; a file of a union
     without them was judged from the given poses)."""
-    corr = (((fit or {}).get("parts" if union else "refine") or {}).get("camera_corrections") or {}).get(view.name) or {}
+    block = (fit or {}).get("parts" if union else "refine") or {}
+    corr = (block.get("camera_corrections") or {}).get(view.name) or {}
     T = corr.get("world_from_camera")
     if T is None:
         return view
