@@ -761,10 +761,10 @@ def _polish(best, masks, views, silhouettes, opt, refine_options, plane, info, c
     if cams is not None:
         seen = [replace(v, world_from_camera=corrected_pose(v.camera_from_world, c[:3], c[3:])) for v, c in
                 zip(views, cams)]
-    if np.all(np.isfinite(Xp)):
-        Xp = drop_unseen(Xp, seen)   # a part may drift out of sight in the polish too
         rinfo["camera_turn_deg"] = [float(np.degrees(np.linalg.norm(c[:3]))) for c in cams]
         rinfo["camera_shift"] = [float(np.linalg.norm(c[3:])) for c in cams]
+    if np.all(np.isfinite(Xp)):
+        Xp = drop_unseen(Xp, seen)   # a part may drift out of sight in the polish too
     ep = disagreement(Xp, masks, seen) if np.all(np.isfinite(Xp)) else math.inf
     kept = ep <= best[1] + 0.25 * opt.gain_abs
     info["polish"] = {"disagreement": ep, "kept": bool(kept), "cameras_corrected": cams is not None,

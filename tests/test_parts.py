@@ -172,6 +172,21 @@ def test_a_part_no_view_sees_is_dropped():
     assert np.array_equal(prune_parts(behind[None], masks, vs.views, 0.0025)[0], behind[None])   # the last stays
 
 
+@pytest.mark.slow
+def test_several_parts_without_camera_corrections():
+    """With the poses taken as exact (no camera prior), the union's polish corrects no camera, writes no
+    corrections, and still finds the two balls (its report of the cameras' turns had ended in a traceback)."""
+    from stages.refine import RefineOptions
+
+    sc, vs, masks = capture(balls())
+    res = reconstruct_viewset(vs, ReconstructOptions(refine=RefineOptions(poses=False)), masks=masks)
+    lo, hi = res.points.min(axis=0) - 0.02, res.points.max(axis=0) + 0.02
+    polish = res.parts_info["polish"]
+    assert len(res.parts) == 2 and union_iou(res.parts, sc.solid, lo, hi) > 0.99
+    assert not polish["cameras_corrected"] and "camera_turn_deg" not in polish["refine"]
+    assert "camera_corrections" not in res.parts_info
+
+
 def test_union_view_iou_counts_as_on_the_whole_image():
     """The model selection's view IoU counts inside the box around outline and silhouette: the same count
     as filling the whole 1280x960 view, also for an outline partly off the image or not on it at all."""
