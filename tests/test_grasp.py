@@ -21,7 +21,7 @@ from stages.geometry import superquadric as sq
 from stages.geometry.plane import horizontal
 from stages.geometry.poses import invert, make_transform, rot_x, rot_z
 from stages.geometry.rotations import matrix_from_rotvec
-from stages.geometry.solids import Box, Cylinder, Ellipsoid
+from stages.geometry.solids import Box, Cylinder, Ellipsoid, Union
 from stages.sim.grasp_judge import holding_grasp, judge, judge_record, true_object
 
 PANDA = preset("panda")
@@ -228,6 +228,24 @@ def test_the_judge_on_hand_made_grasps():
     small = Box([0.06, 0.04, 0.02], make_transform(None, [0.5, 0.0, 0.01]))
     r = judge(true_object(small, TABLE), PANDA, low, 0.07, 0.05)
     assert r["meets"] and not r["table_clear"]                             # fingertips at 1 mm
+
+
+def test_the_judge_holds_one_leg_whose_closing_line_runs_on_through_another():
+    # two 2 cm legs standing 5 cm apart centre to centre (a stool's): the fingers close on the first; the
+    # line runs on through the second, beyond a finger, which is not between the pads (it was counted as the
+    # far contact: 7 cm "wide", and grasps on a stool's legs failed)
+    legs = Union([Box([0.02, 0.02, 0.10], make_transform(None, [0.5, y, 0.05])) for y in (0.0, 0.05)])
+    obj = true_object(legs, TABLE)
+    down = np.column_stack([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]) @ rot_x(math.pi)   # closing along world y
+    one = judge(obj, PANDA, make_transform(down, [0.5, 0.0, 0.08]), 0.04, 0.05, [0, 0, 1], 0.1)
+    assert one["ok"] and abs(one["width"] - 0.02) < 1e-9
+    # opened across both legs, both are between the pads: 7 cm, which a 4 cm opening cannot take
+    both = judge(obj, PANDA, make_transform(down, [0.5, 0.025, 0.08]), 0.08, 0.05, [0, 0, 1], 0.1)
+    assert both["meets"] and abs(both["width"] - 0.07) < 1e-9
+    assert not judge(obj, PANDA, make_transform(down, [0.5, 0.025, 0.08]), 0.02, 0.05)["meets"]   # in the gap
+    # opened 7 cm on the first leg, a finger comes down on the second: its corridor is not clear
+    onto = judge(obj, PANDA, make_transform(down, [0.5, 0.0, 0.08]), 0.07, 0.05, [0, 0, 1], 0.1)
+    assert not onto["corridor_clear"] and not onto["ok"]
 
 
 def test_the_judge_sees_a_finger_buried_in_a_solid():

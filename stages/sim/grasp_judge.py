@@ -10,7 +10,10 @@ gripper file's definition.
 A grasp succeeds when, with friction coefficient ``mu``:
 
 1. the closing line (the gripper frame's y axis through its origin) meets the
-   object (ray against every mesh triangle; the outermost hits are the contacts);
+   object between the fingers (ray against every mesh triangle; the outermost
+   hits within the pre-grasp opening are the contacts: a part further along the
+   line, beyond a finger, is not between the pads; one that crosses a finger's
+   path fails 4);
 2. the contact width is at most the pre-grasp opening - 4 mm (and the opening at
    most the gripper's);
 3. both contact normals (outward, of the hit triangles) lie within atan(mu) of the
@@ -115,6 +118,8 @@ def judge(obj, gripper, world_from_grasp, opening, approach_distance, retreat_di
     out = {"meets": False, "width": None, "width_ok": False, "friction_ok": False, "corridor_clear": False,
            "palm_clear": False, "table_clear": True, "normal_angles_deg": None}
     ts, idx = closing_line_hits(obj, o, y)
+    between = np.abs(ts) <= opening / 2 + 1e-12     # where the pads close; beyond a finger is not held
+    ts, idx = ts[between], idx[between]
     if len(ts) >= 2:
         out["meets"] = True
         width = float(ts[-1] - ts[0])
