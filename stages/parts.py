@@ -72,7 +72,11 @@ class PartsOptions:
                               "than this fraction of its size inside its convex hull.", min=0.0, max=1.0, prefixed=True)
     misfit: float = option(0.04, "Parts: ... or when one superquadric's projections disagree with the silhouettes "
                            "(1 - IoU, mean over views) by more than this (a mug's handle: the views' hull fills the "
-                           "corners beside it and looks convex).", min=0.0, max=1.0, prefixed=True)
+                           "corners beside it and looks convex) ...", min=0.0, max=1.0, prefixed=True)
+    unexplained: float = option(0.02, "Parts: ... or when more than this share of one view's silhouette lies "
+                                "outside the one superquadric's projection (a small handle seen from its side; a "
+                                "box, cylinder or ellipsoid leaves at most about 0.01).", min=0.0, max=1.0,
+                                prefixed=True)
     voxels: int = option(48, "Parts: voxels along the longest side of the visual hull that is cut into parts.",
                          min=12, max=256, prefixed=True)
     split_convexity: float = option(0.95, "Parts: a piece of the hull filling at least this fraction of its convex "
@@ -592,6 +596,12 @@ def union_view_iou(X, mask, camera, world_from_camera, k=256):
 
     Counted inside the box around both (whole pixels, so the same count as on the whole image: the
     object is a small part of a 1280x960 view, and the model selection asks this of every candidate)."""
+    return union_view_overlap(X, mask, camera, world_from_camera, k)[0]
+
+
+def union_view_overlap(X, mask, camera, world_from_camera, k=256):
+    """(IoU, recall) of the union's projection against a silhouette mask (recall: the share of the
+    silhouette inside the projection), counted as ``union_view_iou`` counts."""
     polys = [outline_polygon(x, camera, world_from_camera, k) for x in np.atleast_2d(X)]
     rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
     pts = np.concatenate([p[np.isfinite(p).all(axis=1)] for p in polys] + [np.zeros((0, 2))])
@@ -603,12 +613,12 @@ def union_view_iou(X, mask, camera, world_from_camera, k=256):
     x0, y0 = int(max(lo[0], 0)), int(max(lo[1], 0))
     x1, y1 = int(min(hi[0], camera.width - 1)) + 1, int(min(hi[1], camera.height - 1)) + 1
     if x1 <= x0 or y1 <= y0:
-        return 0.0
+        return 0.0, 0.0
     proj = fill_polygons([p - [x0, y0] for p in polys], x1 - x0, y1 - y0)
     crop = mask[y0:y1, x0:x1]
     inter = np.count_nonzero(proj & crop)
     union = np.count_nonzero(proj | crop)
-    return inter / union if union else 0.0
+    return (inter / union if union else 0.0), inter / max(np.count_nonzero(crop), 1)
 
 
 def disagreement(X, masks, views):
@@ -832,10 +842,13 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
     info["concavity"] = conc = hull_concavity(points) if concavity is None else float(concavity)
     e1, e1_opened = None, forced is None and conc < opt.concavity
     if e1_opened:
-        info["one_part_disagreement"] = e1 = disagreement(one, masks, views)
-        if e1 <= opt.misfit:
+        overlap = np.array([union_view_overlap(one, m, v.camera, v.world_from_camera) for m, v in zip(masks, views)])
+        info["one_part_disagreement"] = e1 = float(np.mean(1.0 - overlap[:, 0]))
+        info["one_part_unexplained"] = lost = float(1.0 - overlap[:, 1].min())
+        if e1 <= opt.misfit and lost <= opt.unexplained:
             info.update(chosen=1, reason=f"the carved hull is convex (concavity {conc:.3f} < {opt.concavity:g}) and "
-                                         f"one superquadric meets the views (disagreement {e1:.3f} <= {opt.misfit:g})",
+                                         f"one superquadric meets the views (disagreement {e1:.3f} <= {opt.misfit:g}, "
+                                         f"at most {lost:.3f} of a silhouette outside it)",
                         time_s=time.perf_counter() - t0)
             return PartsDecision(one, info)
     hull = visual_hull(masks, views, points, opt.voxels, plane)
@@ -853,8 +866,8 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
             # more parts can no longer fall by the absolute margin; a later candidate could only replace the best
             # by as many parts agreeing a few thousandths better (the tuning scenes), which the polish does too
             break
-        # a convex hull opened by the misfit: parts only where the hull is unexplained (a voxelised
-        # ellipsoid fills under split_convexity of its hull, and its cut absorbed a segmentation error)
+        # a convex hull opened by the misfit or the unexplained share: parts only where the hull is unexplained
+        # (a voxelised ellipsoid fills under split_convexity of its hull, and its cut absorbed a segmentation error)
         starts = ([] if e1_opened else [("cut", partitions.get(k, jumps=not forced))])
         starts.append(("grow", grow_start(last, hull)))
         starts = [(how, np.array([moment_superquadric(hull.centres(p)) for p in start]) if how == "cut" else start)

@@ -226,8 +226,33 @@ def test_a_mugs_handle_is_found_where_the_hull_looks_convex():
     hi = cap.scene.solid.mesh(24)[0].max(axis=0) + 0.02
     assert union_iou(res.parts, cap.scene.solid, lo, hi) > 0.98
     one = reconstruct_viewset(cap.views, ReconstructOptions(support_plane=cap.support_plane,
-                                                            parts=PartsOptions(misfit=1.0)), masks=cap.masks)
+                                                            parts=PartsOptions(misfit=1.0, unexplained=1.0)),
+                             masks=cap.masks)
     assert len(one.parts) == 1 and union_iou(one.parts, cap.scene.solid, lo, hi) < 0.96
+
+
+@pytest.mark.slow
+def test_a_small_handle_that_one_superquadric_leaves_out_of_one_view_is_found():
+    """Five views of a mug with a small handle: the hull is convex to the gate (concavity 0.040) and one
+    superquadric's views disagree by 0.028 only (under --parts-misfit), but 7 % of one view's silhouette
+    lies outside it (a box, cylinder or ellipsoid of the single-part suites leaves at most 1.1 %): parts are
+    grown, 2, union IoU 0.994 (one superquadric 0.980, and no grasp: the body is wider than the gripper).
+    Multi-part suite tuning seed 11 as a mug, exact silhouettes, on the table; measured."""
+    from stages.sim import parts_suite as ps
+
+    cap = ps.parts_capture(11, "ideal", "mug", 5, "table")
+    res = reconstruct_viewset(cap.views, ReconstructOptions(support_plane=cap.support_plane), masks=cap.masks)
+    info, opt = res.parts_info, PartsOptions()
+    assert info["concavity"] < opt.concavity and info["one_part_disagreement"] <= opt.misfit
+    assert info["one_part_unexplained"] > 3 * opt.unexplained
+    assert len(res.parts) == 2 and all(t["start"] == "grow" for t in info["tried"][1:])
+    lo = cap.scene.solid.mesh(24)[0].min(axis=0) - 0.02
+    hi = cap.scene.solid.mesh(24)[0].max(axis=0) + 0.02
+    assert union_iou(res.parts, cap.scene.solid, lo, hi) > 0.99
+    one = reconstruct_viewset(cap.views, ReconstructOptions(support_plane=cap.support_plane,
+                                                            parts=PartsOptions(unexplained=1.0)), masks=cap.masks)
+    assert len(one.parts) == 1 and "at most 0.072 of a silhouette outside it" in one.parts_info["reason"]
+    assert union_iou(one.parts, cap.scene.solid, lo, hi) < 0.985
 
 
 def test_a_pieces_fill_is_its_voxels_over_the_hull_of_their_cubes():
