@@ -42,6 +42,7 @@ import warnings
 import time
 from dataclasses import asdict, dataclass, replace
 
+import cv2
 import numpy as np
 from scipy import ndimage
 from scipy.optimize import least_squares
@@ -73,9 +74,9 @@ class PartsOptions:
     misfit: float = option(0.04, "Parts: ... or when one superquadric's projections disagree with the silhouettes "
                            "(1 - IoU, mean over views) by more than this (a mug's handle: the views' hull fills the "
                            "corners beside it and looks convex) ...", min=0.0, max=1.0, prefixed=True)
-    unexplained: float = option(0.02, "Parts: ... or when more than this share of one view's silhouette lies "
-                                "outside the one superquadric's projection (a small handle seen from its side; a "
-                                "box, cylinder or ellipsoid leaves at most about 0.01).", min=0.0, max=1.0,
+    unexplained: float = option(0.02, "Parts: ... or when one piece of a view's silhouette outside the one "
+                                "superquadric's projection holds more than this share of it (a small handle seen "
+                                "from its side; slivers along the outline do not count).", min=0.0, max=1.0,
                                 prefixed=True)
     voxels: int = option(48, "Parts: voxels along the longest side of the visual hull that is cut into parts.",
                          min=12, max=256, prefixed=True)
@@ -596,12 +597,34 @@ def union_view_iou(X, mask, camera, world_from_camera, k=256):
 
     Counted inside the box around both (whole pixels, so the same count as on the whole image: the
     object is a small part of a 1280x960 view, and the model selection asks this of every candidate)."""
-    return union_view_overlap(X, mask, camera, world_from_camera, k)[0]
+    pc = _projection_and_crop(X, mask, camera, world_from_camera, k)
+    if pc is None:
+        return 0.0
+    proj, crop = pc
+    inter = np.count_nonzero(proj & crop)
+    union = np.count_nonzero(proj | crop)
+    return inter / union if union else 0.0
 
 
-def union_view_overlap(X, mask, camera, world_from_camera, k=256):
-    """(IoU, recall) of the union's projection against a silhouette mask (recall: the share of the
-    silhouette inside the projection), counted as ``union_view_iou`` counts."""
+def unexplained_share(X, mask, camera, world_from_camera, k=256, opening=0.03):
+    """The largest piece of the silhouette outside the union's projection, over the silhouette's area,
+    after an opening by a disk of ``opening`` x the square root of that area: the slivers a few pixels of
+    segmentation or pose error leave along the outline (of a thin plate as of a box) do not count, a part
+    the union lacks (a mug's handle beside one superquadric) does."""
+    pc = _projection_and_crop(X, mask, camera, world_from_camera, k)
+    area = np.count_nonzero(mask)
+    if pc is None or area == 0:
+        return 1.0 if area else 0.0
+    proj, crop = pc
+    left = (crop & ~proj).astype(np.uint8)
+    r = max(1, int(round(opening * math.sqrt(area))))
+    left = cv2.morphologyEx(left, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+    n, _, stats, _ = cv2.connectedComponentsWithStats(left, connectivity=8)
+    return float(stats[1:, cv2.CC_STAT_AREA].max()) / area if n > 1 else 0.0
+
+
+def _projection_and_crop(X, mask, camera, world_from_camera, k):
+    """(the union's filled projection, the mask) inside the box around both, or None when it is empty."""
     polys = [outline_polygon(x, camera, world_from_camera, k) for x in np.atleast_2d(X)]
     rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
     pts = np.concatenate([p[np.isfinite(p).all(axis=1)] for p in polys] + [np.zeros((0, 2))])
@@ -613,12 +636,8 @@ def union_view_overlap(X, mask, camera, world_from_camera, k=256):
     x0, y0 = int(max(lo[0], 0)), int(max(lo[1], 0))
     x1, y1 = int(min(hi[0], camera.width - 1)) + 1, int(min(hi[1], camera.height - 1)) + 1
     if x1 <= x0 or y1 <= y0:
-        return 0.0, 0.0
-    proj = fill_polygons([p - [x0, y0] for p in polys], x1 - x0, y1 - y0)
-    crop = mask[y0:y1, x0:x1]
-    inter = np.count_nonzero(proj & crop)
-    union = np.count_nonzero(proj | crop)
-    return (inter / union if union else 0.0), inter / max(np.count_nonzero(crop), 1)
+        return None
+    return fill_polygons([p - [x0, y0] for p in polys], x1 - x0, y1 - y0), mask[y0:y1, x0:x1]
 
 
 def disagreement(X, masks, views):
@@ -842,13 +861,13 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
     info["concavity"] = conc = hull_concavity(points) if concavity is None else float(concavity)
     e1, e1_opened = None, forced is None and conc < opt.concavity
     if e1_opened:
-        overlap = np.array([union_view_overlap(one, m, v.camera, v.world_from_camera) for m, v in zip(masks, views)])
-        info["one_part_disagreement"] = e1 = float(np.mean(1.0 - overlap[:, 0]))
-        info["one_part_unexplained"] = lost = float(1.0 - overlap[:, 1].min())
+        info["one_part_disagreement"] = e1 = disagreement(one, masks, views)
+        info["one_part_unexplained"] = lost = max(unexplained_share(one, m, v.camera, v.world_from_camera)
+                                                  for m, v in zip(masks, views))
         if e1 <= opt.misfit and lost <= opt.unexplained:
             info.update(chosen=1, reason=f"the carved hull is convex (concavity {conc:.3f} < {opt.concavity:g}) and "
                                          f"one superquadric meets the views (disagreement {e1:.3f} <= {opt.misfit:g}, "
-                                         f"at most {lost:.3f} of a silhouette outside it)",
+                                         f"the largest piece of a silhouette outside it {lost:.3f} of it)",
                         time_s=time.perf_counter() - t0)
             return PartsDecision(one, info)
     hull = visual_hull(masks, views, points, opt.voxels, plane)
