@@ -208,6 +208,35 @@ def test_union_view_iou_counts_as_on_the_whole_image():
             assert union_view_iou(X, m, v.camera, v.world_from_camera) == whole
 
 
+def test_what_one_superquadric_leaves_unexplained_is_a_piece_not_slivers():
+    """parts.unexplained_share: the largest piece of a silhouette outside the projection, after an opening.
+    A box's silhouette against its superquadric's projection (corners a little rounder): under 0.5 %; turned
+    2 deg, slivers along the outline: as little (1 - IoU is over 0.06 there); a handle-sized block beside it:
+    about its share of the silhouette (the gate's threshold is 2 %)."""
+    from stages.parts import unexplained_share, union_view_iou
+    from stages.sim.simulate import render_silhouette
+
+    sc, vs, masks = capture({"type": "box", "size": [0.08, 0.06, 0.10], "pose": {"position": [0, 0, 0.05]}})
+    x = np.array([0.04, 0.03, 0.05, 0.1, 0.1, 0, 0, 0, 0, 0, 0.05])
+    turned = x.copy()
+    turned[5] = math.radians(2.0)
+    from stages.geometry.solids import Box, Union
+    from stages.geometry.poses import make_transform
+
+    handle = Union([Box([0.08, 0.06, 0.10], make_transform(None, [0, 0, 0.05])),
+                    Box([0.03, 0.012, 0.05], make_transform(None, [0.055, 0, 0.05]))])
+    for v, m in zip(vs.views, masks):
+        assert unexplained_share(x, m, v.camera, v.world_from_camera) < 0.005
+        assert unexplained_share(turned, m, v.camera, v.world_from_camera) < 0.005
+        assert union_view_iou(turned, m, v.camera, v.world_from_camera) < 0.95   # measured 0.934-0.938
+        with_handle = render_silhouette(handle, v.camera, v.world_from_camera)
+        extra = np.count_nonzero(with_handle & ~m) / np.count_nonzero(with_handle)
+        got = unexplained_share(x, with_handle, v.camera, v.world_from_camera)
+        # the handle's own share (3.6 % where it is seen beside the box, 0.3 % where the box hides it), plus the
+        # box corners the superquadric rounds next to it (measured 4.2 % and 0.65 %)
+        assert (0.03 < got < extra + 0.01) if extra > 0.03 else got < 0.01
+
+
 @pytest.mark.slow
 def test_a_mugs_handle_is_found_where_the_hull_looks_convex():
     """Three views fill the corners beside a mug's handle: the carved hull is convex to the gate
