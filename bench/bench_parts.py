@@ -135,7 +135,7 @@ CONFIDENT = 0.5        # "confident": the confidence at or above this ...
 WRONG_BELOW = 0.85     # ... and the union IoU below this
 SEED_SETS = {"tuning": ps.TUNING_SEEDS, "held-out": ps.HELD_OUT_SEEDS, "first-held-out": ps.FIRST_HELD_OUT_SEEDS,
              "second-held-out": ps.SECOND_HELD_OUT_SEEDS, "third-held-out": ps.THIRD_HELD_OUT_SEEDS,
-             "fourth-held-out": ps.FOURTH_HELD_OUT_SEEDS}
+             "fourth-held-out": ps.FOURTH_HELD_OUT_SEEDS, "fifth-held-out": ps.FIFTH_HELD_OUT_SEEDS}
 
 
 # --- scoring -----------------------------------------------------------------------------------
@@ -542,17 +542,22 @@ def main():
     ap.add_argument("--peer-python", default=sys.executable,
                     help="the interpreter for the peer (numpy, scipy, numba, scikit-learn); default: this one")
     ap.add_argument("--fit-confidence", action="store_true",
-                    help="fit the several-part confidence constants (MULTI_A, MULTI_B) on this run's rows of several "
-                         "parts and keep the rows in bench/confidence_parts_rows.json (tuning seeds only)")
-    ap.add_argument("--fit-from", metavar="ROWS", type=Path, default=None,
-                    help="print the several-part constants fitted on a kept rows file and stop")
+                    help="fit the several-part confidence constants (M0 .. M_MARGIN) on this run's rows of several "
+                         "parts and keep the rows in bench/confidence_parts_rows.json (not on --seeds held-out)")
+    ap.add_argument("--fit-from", metavar="ROWS", type=Path, nargs="+", default=None,
+                    help="print the several-part constants fitted on kept rows or --json files and stop")
+    ap.add_argument("--keep", action="store_true", help="with --fit-from: keep those rows in "
+                    "bench/confidence_parts_rows.json")
     args = ap.parse_args()
     if args.fit_from is not None:
-        rows = confidence_fit.load_rows(args.fit_from)
-        print("MULTI_A, MULTI_B = %s, %s" % confidence_fit.fit_parts_model(rows), f"(from {len(rows)} rows)")
+        rows = [{"set": f.stem, **r} for f in args.fit_from for r in confidence_fit.load_rows(f)
+                if r.get("found_parts", 0) > 1]   # a kept row keeps its own set
+        print_parts_fit(rows, ", ".join(str(f) for f in args.fit_from))
+        if args.keep:
+            confidence_fit.write_parts_rows(confidence_fit.PARTS_ROWS, rows, [f.name for f in args.fit_from])
         return
-    if args.fit_confidence and args.seeds != "tuning":
-        ap.error("--fit-confidence fits on the tuning seeds only (--seeds tuning): the held-out ones stay unfitted")
+    if args.fit_confidence and args.seeds == "held-out":
+        ap.error("--fit-confidence: the held-out seeds stay unfitted (fit on tuning or spent seed sets)")
     if args.peer_path is not None and not (args.peer_path / "Python" / "tests" / "multiquadric_test.py").is_file():
         ap.error(f"--peer-path {args.peer_path}: no Python/tests/multiquadric_test.py there (a checkout of "
                  "EMS-superquadric_fitting is expected)")
@@ -570,10 +575,24 @@ def main():
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
     if args.fit_confidence:
-        confidence_fit.write_parts_rows(confidence_fit.PARTS_ROWS, rows, seeds[: args.limit])
-        kept = confidence_fit.load_rows(confidence_fit.PARTS_ROWS)
-        print("\nMULTI_A, MULTI_B = %s, %s" % confidence_fit.fit_parts_model(kept),
-              f"(from {len(kept)} rows of several parts; rows in {confidence_fit.PARTS_ROWS.name})")
+        confidence_fit.write_parts_rows(confidence_fit.PARTS_ROWS, [{"set": args.seeds, **r} for r in rows],
+                                        [args.seeds])
+        print_parts_fit(confidence_fit.load_rows(confidence_fit.PARTS_ROWS), confidence_fit.PARTS_ROWS.name)
+
+
+def print_parts_fit(rows, what):
+    """The several-part constants fitted on ``rows`` and what they give on those rows."""
+    c = confidence_fit.fit_parts_model(rows)
+    names = (*confidence_fit.PARTS_TERMS, "M_MARGIN")
+    print(f"\nfitted on {len(rows)} rows of several parts ({what}), ridge {confidence_fit.RIDGE}:")
+    print(", ".join(names), "=", ", ".join(f"{v}" for v in c))
+    X = np.array([confidence_fit.parts_design(r) for r in rows])
+    p = 1 / (1 + np.exp(-(c[0] + X @ np.array(c[1:6]))))
+    q = 1 / (1 + np.exp(-(c[0] + X @ np.array(c[1:6]) - c[6])))
+    iou = np.array([r["iou"] for r in rows])
+    print(f"  before the margin: mean {p.mean():.3f} (share at IoU 0.9+ {np.mean(iou >= 0.9):.3f}); with it: "
+          f"{np.sum(q >= 0.5)} of {len(rows)} at 0.5+, {np.mean(iou[q >= 0.5] >= 0.9):.1%} of them at IoU 0.9+, "
+          f"least IoU {iou[q >= 0.5].min(initial=1.0):.3f}")
 
 
 if __name__ == "__main__":

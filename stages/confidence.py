@@ -52,6 +52,24 @@ position error halves. On the confidence suite's thin group (plates, discs, flat
 bars 3-15 % as thick as long; CENTRE_K was chosen on seeds 0-23 and 600-611)
 the fresh seeds 2000-2011 give a mean confidence of 0.46 where 50 % reach IoU
 0.9. ``reconstruct`` warns below 0.5.
+
+**Several parts** (a union): the one-part model ranks unions well but is not
+calibrated on them, and silhouettes that agree to 0.98 do not certify a union's
+shape (from three views a phantom leg or a bar's wrong thickness agrees with every
+silhouette). A union is scored by a second logistic model,
+
+    z_u = M0 + M_ONE z + M_FEW [three views or fewer] + M_SPREAD log(position spread + 0.001)
+             + M_PARTS (parts - 2) + M_RECALL log(1 - worst recall + 0.001)
+    confidence = 1 / (1 + exp(-(z_u - M_MARGIN)))   (halved when view_coverage < 0.2)
+
+fitted (``bench/bench_parts.py --fit-from``, ridge 0.5, the rows kept in
+``bench/confidence_parts_rows.json``) on the results of several parts of the
+multi-part suite's tuning seeds and its spent held-out sets, and moved down by
+M_MARGIN: just above the largest z_u given to a row whose union IoU is under 0.85,
+by the fit on all rows or by the fit without that row's seed set (what the model
+gives a wrong union it has not seen). So it is an estimate of P(IoU >= 0.9) on the
+cautious side, which reaches 0.5 only where no simulated union that wrong did (the
+issue asks for both). Its figures are those of a fresh held-out range (README).
 """
 
 from __future__ import annotations
@@ -67,11 +85,12 @@ from stages.geometry.rasterize import fill_polygons
 from stages.refine import DEFAULT_POSE_SIGMA, outline_polygon
 
 WARN_BELOW = 0.5
-# Several parts: the logistic model is the one-part model, not calibrated on unions. Until it is, a result
-# of several parts gets at most the share of several-part results that reached IoU 0.9 on the confidence
-# suite's "not one superquadric" tuning seeds 0-7 (realistic renders, segment auto, poses off by 0.2 deg):
-# 4 of 8 (the others 0.77-0.87), less a margin, so that it never says "more likely than not" unearned.
-MULTI_PART_CAP = 0.45
+# Several parts: a second logistic model (see parts_logit_from), fitted on the rows of several parts of the
+# multi-part suite (bench/confidence_parts_rows.json; ``bench_parts.py --fit-from`` reproduces these), then moved
+# down by M_MARGIN: just above the largest logit given to a row whose union IoU is under 0.85, by this fit or by
+# the fit without that row's seed set, so that a union is "more likely than not" only where no simulated union
+# that wrong was.
+M0, M_ONE, M_FEW, M_SPREAD, M_PARTS, M_RECALL, M_MARGIN = -9.44, 0.2958, -1.9254, -1.277, -0.698, -2.0729, 3.63
 IOU_SHIFT_MARGIN = 0.105   # a shift of 0.105 half-sizes along one axis leaves IoU 0.9
 CENTRE_K = 0.5             # the position error per axis over the cameras' RMS pose sigma (see position_spread)
 NARROW_BELOW = 0.2          # view coverage below which the depth is not observable (views within ~30 deg)
@@ -134,13 +153,30 @@ def logit_from(features):
             + B_TWO * float(features["views"] == 2))
 
 
-def confidence_from(features):
-    """The model (see the module docstring) on ``features`` as ``quality_block`` records them."""
-    z = logit_from(features)
+def parts_design(features, parts):
+    """The several-part model's inputs from ``features`` and the number of parts: the one-part logit, three
+    views or fewer, log of the position spread, parts beyond two, log(1 - worst recall)."""
+    return [logit_from(features), float(features["views"] <= 3),
+            math.log(features.get("position_spread", 0.0) + 1e-3), float(parts - 2),
+            math.log(1.0 - features["worst_recall"] + 1e-3)]
+
+
+def parts_logit_from(features, parts):
+    """z of the several-part model, before its margin (see M_MARGIN)."""
+    return M0 + float(np.dot([M_ONE, M_FEW, M_SPREAD, M_PARTS, M_RECALL], parts_design(features, parts)))
+
+
+def confidence_from(features, parts=1):
+    """The model (see the module docstring) on ``features`` as ``quality_block`` records them; ``parts``
+    more than one: the several-part model, less its margin (the position spread is one of its inputs)."""
+    if parts > 1:
+        z = parts_logit_from(features, parts) - M_MARGIN
+    else:
+        z = logit_from(features)
     p = 1.0 / (1.0 + math.exp(-max(min(z, 50.0), -50.0)))
     if features["view_coverage"] < NARROW_BELOW:
         p *= 0.5
-    return p * position_factor(features.get("position_spread", 0.0))
+    return p if parts > 1 else p * position_factor(features.get("position_spread", 0.0))
 
 
 def position_factor(spread):
@@ -235,14 +271,14 @@ def quality_block(x, masks, views, poses=None, refine_info=None):
         "weakest_direction": weak_dir.tolist(),
         "features": features,
         "parts": len(as_parts(x)),
-        "confidence": confidence_from(features) if len(as_parts(x)) == 1 else min(confidence_from(features),
-                                                                                   MULTI_PART_CAP),
+        "confidence": confidence_from(features, len(as_parts(x))),
         "meaning": MEANING if len(as_parts(x)) == 1 else MEANING + MULTI_PART_MEANING,
     }
 
 
-MULTI_PART_MEANING = (f"; several parts: at most {MULTI_PART_CAP} (the share of several-part results that reached "
-                      "IoU 0.9 in simulation, until the model is calibrated on unions)")
+MULTI_PART_MEANING = ("; several parts: a second model of the union's agreement, the number of views and parts and "
+                      "the parts' thinness, calibrated on simulated multi-part scenes and cautious: 0.5 or more only "
+                      "where no simulated union under IoU 0.85 was")
 
 
 def quality_warnings(q):
@@ -266,10 +302,14 @@ def _low_confidence_reason(q):
     n = int(q.get("parts", 1))
     rec = q.get("view_recall") or {}
     low = min(rec, key=rec.get) if rec else q["worst_view"]
-    if n > 1 and q["confidence"] >= MULTI_PART_CAP - 1e-12:
-        return (f"{n} parts: a union's confidence is capped at {MULTI_PART_CAP} until the model is calibrated on "
-                f"unions (the views agree with it to IoU {q['worst_view_iou']:.3f} at worst); look at the parts in "
-                "the report")
+    agree = (not rec or rec[low] >= 0.97) and q["worst_view_iou"] >= 0.97
+    if n > 1 and agree:
+        v = len(q.get("view_iou") or {})
+        return (f"the views agree with the {n} parts (IoU {q['worst_view_iou']:.3f} at worst), but "
+                + (f"{v} views leave a union ambiguous (a part can agree with every silhouette and be wrong in depth "
+                   "or thickness); five views or more make it surer" if v <= 3 else
+                   "unions like this one were often wrong in simulation (thin or many parts)")
+                + "; look at the parts in the report")
     if rec and rec[low] < 0.97:
         what = "the parts explain: a part may be missing" if n > 1 else (
             "the superquadric explains: the object may not be a single superquadric (an L, two parts, a handle)")

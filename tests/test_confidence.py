@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from simulated import capture
 
-from stages.confidence import MULTI_PART_CAP, view_coverage
+from stages.confidence import view_coverage
 from stages.formats.recorded import read_middlebury
 from stages.formats.viewset import View, ViewSet
 from stages.geometry.camera_model import Camera
@@ -47,15 +47,34 @@ def test_one_superquadric_objects_score_high(results):
 
 
 def test_objects_no_superquadric_describes_score_clearly_lower_and_warn(results):
+    """One superquadric on an L scores clearly lower than on a box, and warns; --parts auto finds the L's two
+    parts (union IoU 0.975, measured), scored by the several-part model: 0.51 from three views."""
+    import sys
+
+    from stages.confidence import confidence_from
+    from stages.parts import PartsOptions
+
     box = results["box"].quality["confidence"]
-    for name in ("L",):
-        r = results[name]
-        print(f"\n{name}: confidence {r.quality['confidence']:.2f}, worst view IoU {r.quality['worst_view_iou']:.3f} (box {box:.2f})")
-        assert r.quality["confidence"] < 0.5 <= box - 0.4
-        # found as several parts (issue 19): the warning says the union's confidence is capped, not that the
-        # object may not be a single superquadric
-        assert len(r.parts) > 1 and r.quality["parts"] == len(r.parts)
-        assert any("low confidence" in w and "a union's confidence is capped" in w for w in r.warnings), r.warnings
+    doc = centred_orthogonal(L_SHAPE, 0.4, camera={"width": 800, "height": 600, "fov_deg": 50})
+    from stages.sim.simulate import orthogonal_views
+
+    doc["views"] = orthogonal_views(0.4, (0.6, 0.1, 0.05), azimuth0_deg=20)
+    sc, vs, masks = capture(doc)
+    one = reconstruct_viewset(vs, ReconstructOptions(parts=PartsOptions(parts="1")), masks=masks)
+    print(f"\nL as one superquadric: confidence {one.quality['confidence']:.2f}, worst view IoU "
+          f"{one.quality['worst_view_iou']:.3f} (box {box:.2f})")
+    assert one.quality["confidence"] < 0.5 <= box - 0.4
+    assert any("low confidence" in w and "may not be a single superquadric" in w for w in one.warnings)
+    r = results["L"]
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_parts import union_iou
+
+    V = sc.solid.mesh(24)[0]
+    lo, hi = np.minimum(r.points.min(0), V.min(0)) - 0.02, np.maximum(r.points.max(0), V.max(0)) + 0.02
+    iou = union_iou(r.parts, sc.solid, lo, hi)
+    print(f"L as parts: {len(r.parts)}, union IoU {iou:.3f}, confidence {r.quality['confidence']:.2f}")
+    assert len(r.parts) > 1 and r.quality["parts"] == len(r.parts) and iou > 0.97
+    assert r.quality["confidence"] == confidence_from(r.quality["features"], len(r.parts)) > one.quality["confidence"]
 
 
 def test_two_parts_apart_in_every_view_are_two_objects_one_taken_and_said(results):
@@ -131,8 +150,7 @@ def suite():
 @pytest.mark.slow
 def test_the_confidence_predicts_on_held_out_scenes(suite):
     """What the confidence must do (issues 11 and 19), each result judged as the union of its parts:
-    >= 0.7 wherever a one-part result's IoU is >= 0.95, at most the several-part cap on a result of
-    several parts, under 0.5 below IoU 0.85, ranked with the IoU (Spearman >= 0.6).
+    >= 0.7 wherever a one-part result's IoU is >= 0.95, under 0.5 below IoU 0.85 (one part or several), ranked with the IoU (Spearman >= 0.6).
     bench_realistic.py --suite confidence runs the whole held-out set."""
     from scipy.stats import spearmanr
 
@@ -142,11 +160,10 @@ def test_the_confidence_predicts_on_held_out_scenes(suite):
     conf = np.array([row[3] for row in suite])
     several = np.array([row[4] > 1 for row in suite])
     assert conf[(iou >= 0.95) & ~several].min() >= 0.7
-    # an L-shape and two parts come back as several parts (issue 19), whose confidence is capped until the
-    # model is calibrated on unions: never "more likely than not", and never 0.5 or more below IoU 0.85
+    # an L-shape and two parts come back as several parts (issue 19), scored by the several-part model:
+    # never 0.5 or more below IoU 0.85
     not_one = np.array([row[1] in ("L-shape", "two parts") for row in suite])
     assert several[not_one].all() and not several[~not_one].any()
-    assert conf[several].max() <= MULTI_PART_CAP
     assert conf[iou < 0.85].max(initial=0.0) < 0.5
     assert spearmanr(conf, iou).correlation >= 0.6
 
@@ -182,8 +199,11 @@ def test_the_position_factor_trusts_a_box_and_not_a_plate_a_few_millimetres_thic
 def test_thin_objects_get_the_odds_not_a_verdict():
     """Plates, discs and flat bars (fresh seeds 2000-2011 of the thin group, never tuned on: CENTRE_K was
     chosen on 0-23 and 600-611, see bench/seeds.md): their IoU is decided by the cameras' position error,
-    which no view shows, so the confidence must be the odds. Measured (bench_realistic.py --suite confidence
-    --groups thin --seeds 2000-2011): mean 0.46 where 6 of 12 reach IoU 0.9; at most 0.61 below 0.9."""
+    which no view shows, so the confidence must be the odds, or below them. Measured (bench_realistic.py --suite
+    confidence --groups thin --seeds 2000-2011): mean 0.46 where 6 of 12 reach IoU 0.9, at most 0.61 below 0.9,
+    while the two of them that come back as two parts (a plate, 2007, IoU 0.941, and a flat bar, 2009, 0.892:
+    pose error that two pieces absorb) were capped at 0.45; scored by the several-part model, cautious on thin
+    parts, they get 0.23 and 0.05: mean 0.38."""
     from stages.sim.realistic_suite import accuracy_row, confidence_case
 
     rows = []
@@ -195,7 +215,7 @@ def test_thin_objects_get_the_odds_not_a_verdict():
     iou, conf = np.array(rows).T
     share = np.mean(iou >= 0.9)
     assert share >= 5 / 12                       # the scenes are fair: half the thin objects are recovered well
-    assert 0.41 <= conf.mean() <= 0.51 and abs(conf.mean() - share) <= 0.1
+    assert 0.36 <= conf.mean() <= 0.51 and share - 0.14 <= conf.mean() <= share + 0.1
     assert conf[iou < 0.9].max() <= 0.65
 
 
@@ -255,44 +275,95 @@ def test_quality_block_of_several_parts_is_the_unions_agreement():
     assert quality_block(X[:1], masks, views) == body
 
 
-def test_the_several_part_fit_recovers_a_known_calibration():
-    """bench/confidence_fit.py's Platt fit for results of several parts (issue 19): on rows whose outcome
-    follows P(IoU >= 0.9) = 1 / (1 + exp(-(A + B z))) with A = -1.5, B = 0.6, it recovers A and B (the
-    ridge pulls the slope in a little), and the one-part logit it is given is confidence.logit_from's."""
+def _confidence_fit():
     import importlib.util
-    import math
-
-    from stages import confidence as cf
 
     path = Path(__file__).resolve().parents[1] / "bench" / "confidence_fit.py"
     spec = importlib.util.spec_from_file_location("confidence_fit", path)
     fit = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(fit)
+    return fit
+
+
+def _union_features(rng, n):
+    return [({"worst_recall": float(1 - 10 ** rng.uniform(-3, -1)), "second_worst_view_iou": float(rng.uniform(0.9, 0.999)),
+              "camera_correction_ratio": float(rng.uniform(0, 4)), "views": int(rng.choice([3, 5])),
+              "view_coverage": 0.9, "position_spread": float(rng.uniform(0.02, 0.25))}, int(rng.integers(2, 7)))
+            for _ in range(n)]
+
+
+def test_the_several_part_fit_recovers_a_known_calibration():
+    """bench/confidence_fit.py's union model: on rows whose "IoU >= 0.9" follows a known logistic model of
+    confidence.parts_design, it recovers the coefficients (the ridge pulls them in a little), and its margin is
+    the largest logit of a row under IoU 0.85, rounded up: with it, no such row reaches 0.5."""
+    from stages import confidence as cf
+
+    fit = _confidence_fit()
     rng = np.random.default_rng(5)
-    z = rng.normal(0.0, 3.0, 4000)
-    hit = rng.random(4000) < 1 / (1 + np.exp(-(-1.5 + 0.6 * z)))
-    rows = [{"logit": float(v), "iou": 0.95 if h else 0.5} for v, h in zip(z, hit)]
-    a, b = fit.fit_parts_model(rows)
-    assert abs(a + 1.5) < 0.15 and abs(b - 0.6) < 0.06
+    truth = np.array([-4.0, 0.3, -1.5, -1.0, -0.5, -1.0])
+    rows = []
+    for f, k in _union_features(rng, 6000):
+        z = truth[0] + truth[1:] @ cf.parts_design(f, k)
+        hit = rng.random() < 1 / (1 + np.exp(-z))
+        rows.append({"features": f, "found_parts": k, "iou": 0.95 if hit else (0.88 if rng.random() < 0.5 else 0.6)})
+    c = fit.fit_parts_model(rows)
+    assert np.allclose(c[:6], truth, atol=0.25, rtol=0.1), c
+    z = np.array([c[0] + np.dot(c[1:6], cf.parts_design(r["features"], r["found_parts"])) for r in rows])
+    wrong = np.array([r["iou"] < 0.85 for r in rows])
+    assert z[wrong].max() < c[6] <= z[wrong].max() + 0.011
+    assert not np.any((z - c[6] >= 0) & wrong) and np.any((z - c[6] >= 0) & ~wrong)
+
+
+CONFIDENT_UNIONS = 430   # of the 1254 kept rows, 436 reach 0.5 (99.5 % of them at IoU 0.9 or more)
+
+
+def test_the_shipped_several_part_constants_are_the_fit_of_the_kept_rows():
+    """M0 .. M_MARGIN are what bench/confidence_fit.py fits on the rows kept in
+    bench/confidence_parts_rows.json (bench_parts.py --fit-from reproduces them), to the digit; the product's
+    confidence of a union is that model less its margin; on those rows no union under IoU 0.85 reaches 0.5."""
+    import math
+
+    from stages import confidence as cf
+
+    fit = _confidence_fit()
+    rows = fit.load_rows(fit.PARTS_ROWS)
+    assert len(rows) > 1000 and all(r["found_parts"] > 1 for r in rows)
+    assert fit.fit_parts_model(rows) == (cf.M0, cf.M_ONE, cf.M_FEW, cf.M_SPREAD, cf.M_PARTS, cf.M_RECALL, cf.M_MARGIN)
+    conf = []
+    for r in rows:
+        f, k = r["features"], r["found_parts"]
+        z = cf.M0 + np.dot([cf.M_ONE, cf.M_FEW, cf.M_SPREAD, cf.M_PARTS, cf.M_RECALL], cf.parts_design(f, k))
+        p = (1 / (1 + math.exp(-(z - cf.M_MARGIN)))) * (0.5 if f["view_coverage"] < cf.NARROW_BELOW else 1.0)
+        assert cf.confidence_from(f, k) == pytest.approx(p, rel=1e-12)
+        conf.append(p)
+    conf, iou = np.array(conf), np.array([r["iou"] for r in rows])
+    assert conf[iou < 0.85].max() < 0.5
+    assert np.mean(iou[conf >= 0.5] >= 0.9) >= 0.99 and np.sum(conf >= 0.5) >= CONFIDENT_UNIONS
+    # one part: the one-part model, as before
     f = {"worst_recall": 0.97, "second_worst_view_iou": 0.95, "camera_correction_ratio": 0.5, "views": 3,
          "view_coverage": 1.0, "position_spread": 0.0}
     assert math.isclose(1 / (1 + math.exp(-cf.logit_from(f))), cf.confidence_from(f), rel_tol=1e-12)
 
 
 def test_a_unions_low_confidence_is_said_in_the_words_of_parts():
-    """A union's confidence is capped at MULTI_PART_CAP: the warning says so (it said "the object may not be a
-    single superquadric" of a three-part L whose views agreed to 0.988); below the cap, its reasons name parts."""
+    """A union whose views agree but whose confidence is low is told why in the words of parts (it was told
+    "the object may not be a single superquadric" of a three-part L whose views agreed to 0.988, then that a
+    cap applied); where a view disagrees, its reasons name parts."""
     from stages.confidence import quality_warnings
 
-    def block(conf, parts, recall=0.995, iou=0.988):
+    def block(conf, parts, recall=0.995, iou=0.988, views=3):
         return {"confidence": conf, "parts": parts, "view_recall": {"a": 0.999, "b": recall},
                 "worst_view": "b", "worst_view_iou": iou, "view_coverage": 0.95,
-                "view_iou": {"a": 0.99, "b": iou, "c": 0.99},
+                "view_iou": dict(zip("abcde", (0.99, iou, 0.99, 0.99, 0.99)[:views])),
                 "weakest_direction": [0.0, 0.0, 1.0]}
 
-    capped = quality_warnings(block(MULTI_PART_CAP, 3))
-    assert len(capped) == 1 and f"3 parts: a union's confidence is capped at {MULTI_PART_CAP}" in capped[0]
-    assert "0.988" in capped[0] and "single superquadric" not in capped[0]
+    three = quality_warnings(block(0.3, 3))
+    assert len(three) == 1 and "the views agree with the 3 parts (IoU 0.988 at worst)" in three[0]
+    assert "3 views leave a union ambiguous" in three[0] and "five views or more" in three[0]
+    assert "single superquadric" not in three[0] and "capped" not in three[0]
+    five = quality_warnings(block(0.3, 4, views=5))[0]
+    assert "the 4 parts" in five and "often wrong in simulation" in five and "five views" not in five
+    assert not quality_warnings(block(0.8, 3, views=5))                # a confident union: nothing to say
     missing = quality_warnings(block(0.2, 2, recall=0.9))[0]
     assert "view 'b' holds 10% more than the parts explain: a part may be missing" in missing
     misplaced = quality_warnings(block(0.2, 2, iou=0.8))[0]
