@@ -49,7 +49,7 @@ def test_one_superquadric_objects_score_high(results):
 def test_objects_no_superquadric_describes_score_clearly_lower_and_warn(results):
     """One superquadric on an L scores clearly lower than on a box, and warns; --parts auto finds the L's two
     parts (union IoU 0.975, measured), scored by the several-part model: 0.51 from three views."""
-    import sys
+    from test_parts import union_iou
 
     from stages.confidence import confidence_from
     from stages.parts import PartsOptions
@@ -66,9 +66,6 @@ def test_objects_no_superquadric_describes_score_clearly_lower_and_warn(results)
     assert one.quality["confidence"] < 0.5 <= box - 0.4
     assert any("low confidence" in w and "may not be a single superquadric" in w for w in one.warnings)
     r = results["L"]
-    sys.path.insert(0, str(Path(__file__).parent))
-    from test_parts import union_iou
-
     V = sc.solid.mesh(24)[0]
     lo, hi = np.minimum(r.points.min(0), V.min(0)) - 0.02, np.maximum(r.points.max(0), V.max(0)) + 0.02
     iou = union_iou(r.parts, sc.solid, lo, hi)
@@ -150,7 +147,8 @@ def suite():
 @pytest.mark.slow
 def test_the_confidence_predicts_on_held_out_scenes(suite):
     """What the confidence must do (issues 11 and 19), each result judged as the union of its parts:
-    >= 0.7 wherever a one-part result's IoU is >= 0.95, under 0.5 below IoU 0.85 (one part or several), ranked with the IoU (Spearman >= 0.6).
+    >= 0.7 wherever a one-part result's IoU is >= 0.95, under 0.5 below IoU 0.85 (one part or several),
+    ranked with the IoU (Spearman >= 0.6).
     bench_realistic.py --suite confidence runs the whole held-out set."""
     from scipy.stats import spearmanr
 
@@ -286,7 +284,8 @@ def _confidence_fit():
 
 
 def _union_features(rng, n):
-    return [({"worst_recall": float(1 - 10 ** rng.uniform(-3, -1)), "second_worst_view_iou": float(rng.uniform(0.9, 0.999)),
+    return [({"worst_recall": float(1 - 10 ** rng.uniform(-3, -1)),
+              "second_worst_view_iou": float(rng.uniform(0.9, 0.999)),
               "camera_correction_ratio": float(rng.uniform(0, 4)), "views": int(rng.choice([3, 5])),
               "view_coverage": 0.9, "position_spread": float(rng.uniform(0.02, 0.25))}, int(rng.integers(2, 7)))
             for _ in range(n)]

@@ -281,7 +281,8 @@ def test_a_small_handle_that_one_superquadric_leaves_out_of_one_view_is_found():
     assert union_iou(res.parts, cap.scene.solid, lo, hi) > 0.99
     one = reconstruct_viewset(cap.views, ReconstructOptions(support_plane=cap.support_plane,
                                                             parts=PartsOptions(unexplained=1.0)), masks=cap.masks)
-    assert len(one.parts) == 1 and "the largest piece of a silhouette outside it 0.070 of it" in one.parts_info["reason"]
+    assert len(one.parts) == 1
+    assert "the largest piece of a silhouette outside it 0.070 of it" in one.parts_info["reason"]
     assert union_iou(one.parts, cap.scene.solid, lo, hi) < 0.985
 
 
