@@ -243,8 +243,8 @@ def quality_block(x, masks, views, poses=None, refine_info=None):
     ``refine_info`` the ``refine.RefineInfo`` (its camera corrections and priors), or None.
 
     Several parts: each view's agreement is the union's projection's, the coverage is seen
-    from ``union_centre``, the position spread is ``union_position_spread``; the logistic
-    model is the one-part model (not yet calibrated on several parts)."""
+    from ``union_centre``, the position spread is ``union_position_spread``; the confidence is
+    the several-part model's (``confidence_from(features, parts)``)."""
     poses = poses if poses is not None else [v.world_from_camera for v in views]
     iou, prec, rec = {}, {}, {}
     for v, m, T in zip(views, masks, poses):

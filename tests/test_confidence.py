@@ -221,15 +221,11 @@ def test_the_shipped_constants_are_the_fit_of_the_recorded_rows():
     """The model's coefficients are what bench/confidence_fit.py fits on the rows recorded from the fit
     seeds (bench/confidence_fit_rows.json), to the digit; and the bench's inputs are the model's: the
     confidence recomputed from each row's features is the product's."""
-    import importlib.util
     import math
 
     from stages import confidence as cf
 
-    path = Path(__file__).resolve().parents[1] / "bench" / "confidence_fit.py"
-    spec = importlib.util.spec_from_file_location("confidence_fit", path)
-    fit = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(fit)
+    fit = _confidence_fit()
     rows = fit.read_rows()
     assert len(rows) == 84 and {r["seed"] for r in rows} == set(range(12))
     assert fit.fit_model(rows) == (cf.B0, cf.B_RECALL, cf.B_SECOND, cf.B_CAMERAS, cf.B_TWO)
