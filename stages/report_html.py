@@ -121,15 +121,18 @@ def confidence_class(c):
 
 def confidence_inputs(quality):
     """What the confidence is computed from (stages.confidence: a logistic model of these, times a
-    factor for the position error the cameras leave), as one line for a page."""
+    factor for the position error the cameras leave; for several parts the several-part model, which
+    also takes their number), as one line for a page."""
     f = quality.get("features") or {}
+    n = int(quality.get("parts") or 1)
     parts = [("worst view recall", f.get("worst_recall")), ("second-worst view IoU", f.get("second_worst_view_iou")),
              ("largest camera correction / its prior", f.get("camera_correction_ratio")),
              ("views", f.get("views")), ("view coverage", f.get("view_coverage")),
-             ("position spread", f.get("position_spread"))]
+             ("position spread", f.get("position_spread"))] + ([("parts", n)] if n > 1 else [])
     shown = ", ".join(f"{k} {fmt(v)}" for k, v in parts if v is not None)
-    return ("from a logistic model (fitted on the confidence suite) of " + shown) if shown else \
-        "its inputs are not recorded in this file"
+    model = ("the several-part logistic model (fitted on the multi-part suite)" if n > 1 else
+             "a logistic model (fitted on the confidence suite)")
+    return f"from {model} of {shown}" if shown else "its inputs are not recorded in this file"
 
 
 def _quality_html(quality, warnings, view_rows):

@@ -297,6 +297,22 @@ def test_page_shows_confidence_meaning_per_view_iou_and_warnings(two_view_run, t
     assert page.index("Warnings (") < page.index("<h2>Views</h2>")          # seen first
 
 
+def test_the_page_names_the_model_its_confidence_came_from():
+    """One part: the one-part model and its inputs; several parts: the several-part model (fitted on the
+    multi-part suite), with the number of parts among its inputs (it had named the one-part model for both)."""
+    from stages.report_html import confidence_inputs
+
+    f = {"worst_recall": 0.99, "second_worst_view_iou": 0.98, "camera_correction_ratio": 1.5, "views": 3,
+         "view_coverage": 0.98, "position_spread": 0.05}
+    one = confidence_inputs({"features": f, "parts": 1})
+    assert one.startswith("from a logistic model (fitted on the confidence suite) of worst view recall 0.99")
+    assert "parts" not in one
+    union = confidence_inputs({"features": f, "parts": 3})
+    assert union.startswith("from the several-part logistic model (fitted on the multi-part suite) of worst view")
+    assert union.endswith("position spread 0.05, parts 3")
+    assert confidence_inputs({}) == "its inputs are not recorded in this file"
+
+
 def test_truth_column_is_the_truth_in_the_fits_form(tmp_path):
     """A 50 x 80 x 30 mm box lying flat, its truth given with its axes in another
     order (a1 = 25 mm along the box's width): a correct fit reads equal to the truth
