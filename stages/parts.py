@@ -598,27 +598,41 @@ def union_view_iou(X, mask, camera, world_from_camera, k=256):
     Counted inside the box around both (whole pixels, so the same count as on the whole image: the
     object is a small part of a 1280x960 view, and the model selection asks this of every candidate)."""
     pc = _projection_and_crop(X, mask, camera, world_from_camera, k)
+    return 0.0 if pc is None else _iou(*pc)
+
+
+def unexplained_share(X, mask, camera, world_from_camera, k=256):
+    """The largest piece of the silhouette outside the union's projection, over the silhouette's area,
+    after an opening by a disk of ``OPENING`` x the square root of that area: the slivers a few pixels of
+    segmentation or pose error leave along the outline (of a thin plate as of a box) do not count, a part
+    the union lacks (a mug's handle beside one superquadric) does."""
+    return iou_and_unexplained(X, mask, camera, world_from_camera, k)[1]
+
+
+def iou_and_unexplained(X, mask, camera, world_from_camera, k=256):
+    """(``union_view_iou``, ``unexplained_share``) from one projection (the gate asks both of one part)."""
+    pc = _projection_and_crop(X, mask, camera, world_from_camera, k)
     if pc is None:
-        return 0.0
-    proj, crop = pc
+        return 0.0, (1.0 if mask.any() else 0.0)
+    return _iou(*pc), _unexplained(*pc)
+
+
+OPENING = 0.03   # unexplained_share's opening, x the square root of the silhouette's area
+
+
+def _iou(proj, crop):
     inter = np.count_nonzero(proj & crop)
     union = np.count_nonzero(proj | crop)
     return inter / union if union else 0.0
 
 
-def unexplained_share(X, mask, camera, world_from_camera, k=256, opening=0.03):
-    """The largest piece of the silhouette outside the union's projection, over the silhouette's area,
-    after an opening by a disk of ``opening`` x the square root of that area: the slivers a few pixels of
-    segmentation or pose error leave along the outline (of a thin plate as of a box) do not count, a part
-    the union lacks (a mug's handle beside one superquadric) does."""
-    pc = _projection_and_crop(X, mask, camera, world_from_camera, k)
-    area = np.count_nonzero(mask)
-    if pc is None or area == 0:
-        return 1.0 if area else 0.0
-    proj, crop = pc
-    left = (crop & ~proj).astype(np.uint8)
-    r = max(1, int(round(opening * math.sqrt(area))))
-    left = cv2.morphologyEx(left, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+def _unexplained(proj, crop):
+    area = np.count_nonzero(crop)   # the crop holds the whole silhouette
+    if area == 0:
+        return 0.0
+    r = max(1, int(round(OPENING * math.sqrt(area))))
+    left = cv2.morphologyEx((crop & ~proj).astype(np.uint8), cv2.MORPH_OPEN,
+                            cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
     n, _, stats, _ = cv2.connectedComponentsWithStats(left, connectivity=8)
     return float(stats[1:, cv2.CC_STAT_AREA].max()) / area if n > 1 else 0.0
 
@@ -861,9 +875,9 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
     info["concavity"] = conc = hull_concavity(points) if concavity is None else float(concavity)
     e1, e1_opened = None, forced is None and conc < opt.concavity
     if e1_opened:
-        info["one_part_disagreement"] = e1 = disagreement(one, masks, views)
-        info["one_part_unexplained"] = lost = max(unexplained_share(one, m, v.camera, v.world_from_camera)
-                                                  for m, v in zip(masks, views))
+        agree = np.array([iou_and_unexplained(one, m, v.camera, v.world_from_camera) for m, v in zip(masks, views)])
+        info["one_part_disagreement"] = e1 = float(np.mean(1.0 - agree[:, 0]))   # ``disagreement``'s count
+        info["one_part_unexplained"] = lost = float(agree[:, 1].max())
         if e1 <= opt.misfit and lost <= opt.unexplained:
             info.update(chosen=1, reason=f"the carved hull is convex (concavity {conc:.3f} < {opt.concavity:g}) and "
                                          f"one superquadric meets the views (disagreement {e1:.3f} <= {opt.misfit:g}, "
