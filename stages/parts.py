@@ -53,6 +53,7 @@ from stages.fit import local_rotation
 from stages.geometry import superquadric as sq
 from stages.geometry.outline import in_front
 from stages.geometry.rasterize import fill_polygons
+from stages.geometry.silhouette_field import OutsideField
 from stages.refine import (Projector, corrected_pose, correction_record, directions, nearest_directions,
                            outline_distances, outline_polygon, plane_gaps, robust_loss)
 from stages.stage_options import option
@@ -89,6 +90,10 @@ class PartsOptions:
                               max=10_000, prefixed=True)
     polish_evals: int = option(60, "Parts: evaluations refining the chosen parts further (0: none) ...", min=0,
                                max=10_000, prefixed=True)
+    outside: float = option(1.0, "Parts: the weight of the union's outline outside each silhouette (pixels "
+                            "past it) beside the silhouette's boundary against the outline (0: that side only; "
+                            "a thin part could then reach far past its silhouette at little cost).", min=0.0,
+                            max=100.0, prefixed=True)
     restart_evals: int = option(20, "Parts: ... in solves of at most this many, each started afresh where the last "
                                 "ended, while they lower the cost.", min=1, max=10_000, prefixed=True)
 
@@ -339,18 +344,17 @@ def iter_hull_pieces(hull, max_parts, split_convexity):
 
 class HullPartitions:
     """``iter_hull_pieces`` asked for one number of parts at a time: a cut is made only when a
-    number of parts needs it (the search over K usually stops long before ``max_parts``)."""
+    number of parts needs it (the search over K usually stops long before ``max_parts``).
 
-    def __init__(self, hull, max_parts, split_convexity):
-        self._gen = iter_hull_pieces(hull, max_parts, split_convexity)
+    ``extra``: the cuts may go on to ``max_parts + extra`` pieces, for ``deepest`` only."""
+
+    def __init__(self, hull, max_parts, split_convexity, extra=0):
+        self._gen = iter_hull_pieces(hull, max_parts + extra, split_convexity)
         self._made, self._top, self._offered = {}, 0, set()
+        self.max_parts = max_parts
+        self.jumped = False   # a partition was offered for fewer pieces than it has
 
-    def get(self, k, jumps=False):
-        """The partition into k pieces, or None when the cuts pass k or stop before it.
-
-        ``jumps``: where one cut passes k (a plane under a stool's seat frees all four legs at
-        once: 1 piece, then 6), the partition it made instead, once; otherwise no number of
-        parts the search reaches would ever be offered that cut."""
+    def _make(self, k):
         while self._top < k:
             try:
                 n, pieces = next(self._gen)
@@ -358,13 +362,30 @@ class HullPartitions:
                 break
             self._made.setdefault(n, pieces)
             self._top = max(self._top, n)
+
+    def get(self, k, jumps=False):
+        """The partition into k pieces, or None when the cuts pass k or stop before it.
+
+        ``jumps``: where one cut passes k (a plane under a stool's seat frees all four legs at
+        once: 1 piece, then 6), the partition it made instead, once (its ``max_parts`` largest
+        pieces if it has more); otherwise no number of parts the search reaches would ever be
+        offered that cut."""
+        self._make(k)
         if k in self._made or not jumps:
             return self._made.get(k)
         past = min((n for n in self._made if n > k and n not in self._offered), default=None)
         if past is None:
             return None
         self._offered.add(past)
-        return self._made[past]
+        self.jumped = True
+        return self._made[past][:self.max_parts]
+
+    def deepest(self):
+        """The partition of the most pieces the cuts make (up to ``max_parts + extra``), or None when it
+        has no more than ``max_parts``."""
+        self._make(math.inf)
+        n = max(self._made, default=0)
+        return self._made[n] if n > self.max_parts else None
 
 
 def hull_pieces(hull, max_parts, split_convexity):
@@ -414,8 +435,11 @@ class UnionResiduals:
     theta is K blocks of 11: sizes and centre normalised by (centre, scale), exponents,
     and a local rotation increment about each part's R0."""
 
-    def __init__(self, views, centre, scale, R0s, k=48, plane=None, camera_sigma=None, prior_px=0.3):
+    def __init__(self, views, centre, scale, R0s, k=48, plane=None, camera_sigma=None, prior_px=0.3, fields=None,
+                 outside_w=1.0):
         self.P = Projector(views, centre, scale)
+        # the other way: each part's outline samples outside their view's silhouette (OutsideField), in pixels
+        self.fields, self.outside_w = fields, float(outside_w)
         # each camera's small turn (rad, its own frame) and shift (normalised) after the K blocks, with a
         # Gaussian prior: a correction of one sigma costs as much as prior_px at every boundary point of its view
         self.cams = camera_sigma is not None
@@ -449,6 +473,34 @@ class UnionResiduals:
         """(V, 6) the prior's sigma of every camera's turn (rad) and shift (normalised)."""
         return np.column_stack([np.repeat(self.rot_sigma[:, None], 3, 1), np.repeat(self.shift_sigma[:, None], 3, 1)])
 
+    def _outside(self, th, Rs, dRs, part, h, touch, ncols):
+        """The outline samples' distances outside their silhouettes (K V k,) pixels and their Jacobian.
+
+        A sample is the touching point of its direction u on its part's outline; its Jacobian counts
+        the point's motion along u only (dD = (grad D . u) dh, h its support), as the boundary points'
+        rows hold their nearest direction. (With the motion along the outline too, from the
+        neighbouring directions' dh, the rows were exact to 1-12 %, and the tuning seeds' union IoU
+        0.016 lower: the touching points of a boxy part jump between directions at its corners.)"""
+        vi = np.tile(self.vi_poly, self.K)
+        u = np.tile(self.u_all, (self.K, 1))
+        D, G = np.zeros(len(vi)), np.zeros((len(vi), 2))
+        for i, field in enumerate(self.fields):
+            rows = vi == i
+            D[rows], G[rows] = field(touch[rows])
+        J = np.zeros((len(vi), ncols))
+        sel = np.flatnonzero((D > 0) & np.isfinite(h))
+        if len(sel):
+            got = self.P.support(vi[sel], u[sel], th[part[sel]], Rs[part[sel]], dRs[part[sel]], h_start=h[sel],
+                                 camera_jac=self.cams)
+            gu = np.einsum("ij,ij->i", G[sel], u[sel])[:, None]
+            J[sel[:, None], 11 * part[sel][:, None] + np.arange(11)] = gu * got[2]
+            if self.cams:   # as the boundary points' rows: a camera's turn (Jc), its shift as the parts' opposite
+                cols = 11 * self.K + 6 * vi[sel][:, None]
+                J[sel[:, None], cols + np.arange(3)] = gu * got[3]
+                J[sel[:, None], cols + 3 + np.arange(3)] = -gu * got[2][:, 8:11]
+        w = self.outside_w
+        return w * np.nan_to_num(D), w * np.nan_to_num(J, nan=0.0, posinf=0.0, neginf=0.0)
+
     def __call__(self, theta, jac=False):
         if self.cache[0] is not None and np.array_equal(self.cache[0], theta):
             return (self.cache[1], self.cache[2]) if jac else self.cache[1]
@@ -481,6 +533,9 @@ class UnionResiduals:
         J = np.zeros((n, 11 * K + (6 * V if self.cams else 0)))
         J[np.arange(n)[:, None], 11 * owner[:, None] + np.arange(11)] = -self.f_pts[:, None] * Jj
         r = np.clip(np.nan_to_num(r, nan=1e6, posinf=1e6, neginf=-1e6), -1e6, 1e6)
+        if self.fields is not None:
+            r_out, J_out = self._outside(th, Rs, dRs, part, h, touch, J.shape[1])
+            r, J = np.concatenate([r, r_out]), np.vstack([J, J_out])
         if self.cams:   # a camera's turn moves its outline (Jc); its shift moves it as the parts' opposite
             cols = 11 * K + 6 * self.vi_pts[:, None]
             J[np.arange(n)[:, None], cols + np.arange(3)] = -self.f_pts[:, None] * got[3]
@@ -504,7 +559,7 @@ class UnionResiduals:
 
 
 def refine_union(X0, silhouettes, options=None, refine_options=None, plane=None, evaluations=None, restart=0,
-                 camera_sigma=None):
+                 camera_sigma=None, fields=None):
     """Refine the (K, 11) parts ``X0`` jointly against ``silhouettes`` (refine.ViewSilhouette
     list). Returns ((K, 11) parts, info).
 
@@ -522,7 +577,7 @@ def refine_union(X0, silhouettes, options=None, refine_options=None, plane=None,
     cams = None if camera_sigma is None else np.zeros((len(silhouettes), 6))
     while used < total:
         X_new, info = _union_solve(X, silhouettes, min(chunk, total - used), refine_options, plane,
-                                   None if cams is None else (camera_sigma, cams))
+                                   None if cams is None else (camera_sigma, cams), fields, opt.outside)
         used, solves = used + info["evaluations"], solves + 1
         first = first or info
         if not np.all(np.isfinite(X_new)):
@@ -542,7 +597,8 @@ def _robust_cost(r, loss, f_scale):
     return float(0.5 * f_scale ** 2 * np.sum(loss((r / f_scale) ** 2)[0]))
 
 
-def _union_solve(X0, silhouettes, evaluations, refine_options=None, plane=None, cameras=None):
+def _union_solve(X0, silhouettes, evaluations, refine_options=None, plane=None, cameras=None, fields=None,
+                 outside=1.0):
     """One least-squares solve of ``refine_union`` from the (K, 11) parts ``X0``, at most ``evaluations``;
     ``cameras``: (sigmas (rot (V,) rad, shift (V,) world), start (V, 6) turn and world shift) to correct
     every camera jointly (``info["cameras"]``: (V, 6) turns and world shifts)."""
@@ -559,6 +615,7 @@ def _union_solve(X0, silhouettes, evaluations, refine_options=None, plane=None, 
     hi = np.tile(np.r_[[np.inf] * 3, [_E_MAX] * 2, [np.inf] * 6], K)
     th0 = np.clip(th0, lo + 1e-9, hi - 1e-9)
     model = UnionResiduals(silhouettes, centre, scale, R0s, plane=plane,
+                           fields=None if outside <= 0 else fields, outside_w=outside,
                            camera_sigma=None if cameras is None else cameras[0],
                            prior_px=float(getattr(refine_options, "pose_prior_px", 0.3)))
     if cameras is not None:
@@ -743,9 +800,9 @@ def grow_start(X_prev, hull):
     return np.vstack([X_prev, extra[None]])
 
 
-def _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, prune):
+def _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, prune, fields=None):
     """Refine a start of K parts as a union; returns (parts, disagreement, BIC, refine info)."""
-    X, rinfo = refine_union(X0, silhouettes, opt, refine_options, plane)
+    X, rinfo = refine_union(X0, silhouettes, opt, refine_options, plane, fields=fields)
     if prune:
         X, e = prune_parts(X, masks, views, 0.25 * opt.gain_abs)
     else:
@@ -753,17 +810,38 @@ def _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, prune)
     return X, e, bic(outline_residuals(X, silhouettes), 11 * len(X)), rinfo
 
 
-def _best_start(starts, k, masks, views, silhouettes, opt, refine_options, plane, forced, tried):
+def _best_start(starts, k, masks, views, silhouettes, opt, refine_options, plane, forced, tried, fields=None):
     """The better of the starts [(how, (K, 11) parts)] for k pieces, each refined as a union and appended to
     ``tried``: (disagreement, how, parts, BIC). (Screening them, each refined a third of its evaluations and
     only the better one the rest, was tried: 7 % less CPU, 0.010 less union IoU with exact silhouettes on
     the tuning seeds; a grown start behind after a third of its solve can end ahead.)"""
     cands = []
     for how, X0 in starts:
-        X, ek, bk, rinfo = _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, not forced)
+        X, ek, bk, rinfo = _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, not forced, fields)
         cands.append((ek, how, X, bk))
         tried.append({"start": how, "pieces": k, "parts": len(X), "disagreement": ek, "bic": bk, "refine": rinfo})
     return min(cands, key=lambda c: c[0])
+
+
+# a cut that freed several pieces at once (a stool's legs, with the ghosts three views leave between them) is
+# followed by up to this many cuts past --max-parts: a piece holding two legs and a ghost fits as a sheet
+EXTRA_PIECES = 3
+
+
+def _over_cut(partitions, best, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields):
+    """After a jumping cut: the deepest partition (more pieces than ``--max-parts``) refined as a union
+    and pruned; weighed by the rule when the pruning brought it within ``--max-parts``. Returns the best."""
+    pieces = partitions.deepest()
+    if pieces is None:
+        return best
+    X0 = np.array([moment_superquadric(hull.centres(p)) for p in pieces])
+    ek, _, X, bk = _best_start([("over-cut", X0)], len(pieces), masks, views, silhouettes, opt, refine_options,
+                               plane, None, tried, fields)
+    if len(X) > opt.max_parts:   # still too many after the pruning: the largest, refined again
+        X = X[np.argsort([-sq.volume_of(x) for x in X])[:opt.max_parts]]
+        ek, _, X, bk = _best_start([("over-cut, largest", X)], len(pieces), masks, views, silhouettes, opt,
+                                   refine_options, plane, None, tried, fields)
+    return rule_step(best, (X, ek, bk), opt, None, 0, fewer_slack=0.25 * opt.gain_abs)[0]
 
 
 def rule_step(best, cand, opt, forced, misses, fewer_slack=0.0):
@@ -786,7 +864,7 @@ def rule_step(best, cand, opt, forced, misses, fewer_slack=0.0):
     return best, misses + 1
 
 
-def _polish(best, masks, views, silhouettes, opt, refine_options, plane, info, camera_sigma=None):
+def _polish(best, masks, views, silhouettes, opt, refine_options, plane, info, camera_sigma=None, fields=None):
     """The chosen (parts, disagreement, BIC) refined further in restarted solves (``refine_union``'s
     ``restart``), with every camera's pose corrected under ``camera_sigma`` when given (the one-part
     refinement's prior: no view's pose is exact, and a union refined on wrong poses fits their error),
@@ -798,7 +876,7 @@ def _polish(best, masks, views, silhouettes, opt, refine_options, plane, info, c
     if len(X) < 2 or opt.polish_evals <= 0:
         return X, None
     Xp, rinfo = refine_union(X, silhouettes, opt, refine_options, plane, opt.polish_evals, opt.restart_evals,
-                             camera_sigma)
+                             camera_sigma, fields)
     cams = rinfo.pop("cameras", None)
     seen = views
     if cams is not None:
@@ -885,9 +963,10 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
                         time_s=time.perf_counter() - t0)
             return PartsDecision(one, info)
     hull = visual_hull(masks, views, points, opt.voxels, plane)
+    fields = [OutsideField(m, v.camera) for m, v in zip(masks, views)] if opt.outside > 0 else None
     max_k = forced or opt.max_parts
     # forced: every piece may be cut (a fill fraction is never above 1.01); auto: only the least convex
-    partitions = HullPartitions(hull, max_k, 1.01 if forced else opt.split_convexity)
+    partitions = HullPartitions(hull, max_k, 1.01 if forced else opt.split_convexity, 0 if forced else EXTRA_PIECES)
     e1 = disagreement(one, masks, views) if e1 is None else e1
     best = (one, e1, bic(outline_residuals(one, silhouettes), 11))
     tried = [{"parts": 1, "disagreement": e1, "bic": best[2]}]
@@ -907,14 +986,17 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
                   for how, start in starts if start is not None]
         if not starts:
             break
-        ek, how, X, bk = _best_start(starts, k, masks, views, silhouettes, opt, refine_options, plane, forced, tried)
+        ek, how, X, bk = _best_start(starts, k, masks, views, silhouettes, opt, refine_options, plane, forced, tried,
+                                     fields)
         last = X
         # pruned back to fewer parts: as well within a quarter of the absolute margin (the pruning's tolerance)
         best, misses = rule_step(best, (X, ek, bk), opt, forced, misses, fewer_slack=0.25 * opt.gain_abs)
+    if partitions.jumped and best[1] >= opt.gain_abs:
+        best = _over_cut(partitions, best, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields)
     if forced and len(best[0]) != forced:
         raise ShapesilError(f"--parts {forced}: found no start of {forced} parts in the visual hull "
                             f"(tried up to {max((t['parts'] for t in tried), default=1)})")
-    chosen, poses = _polish(best, masks, views, silhouettes, opt, refine_options, plane, info, camera_sigma)
+    chosen, poses = _polish(best, masks, views, silhouettes, opt, refine_options, plane, info, camera_sigma, fields)
     n = len(chosen)
     info.update(chosen=n, tried=tried, voxel_size=hull.size, time_s=time.perf_counter() - t0,
                 reason="forced" if forced else ("one superquadric explains the silhouettes as well" if n == 1

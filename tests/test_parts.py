@@ -136,6 +136,11 @@ def test_a_cut_freeing_more_pieces_than_parts_allowed_offers_the_largest():
     assert {len(p) for p in pieces if p is not None} == {1, 6}
     assert sorted(len(p) for p in pieces[5]) == [3 * 3 * 26] + [6 * 6 * 26] * 4 + [45 * 45 * 4]   # a phantom left out
     assert {len(p) for p in hull_pieces(hull, 7, 0.95) if p is not None} == {1, 7}
+    # cuts past --max-parts, for the search's over-cut only: what the jump offers is as before, the seven are kept
+    deep = HullPartitions(hull, 6, 0.95, extra=3)
+    assert sorted(len(p) for p in deep.get(2, jumps=True)) == sorted(len(p) for p in pieces[5]) and deep.jumped
+    assert sorted(len(p) for p in deep.deepest()) == [3 * 3 * 26] * 2 + [6 * 6 * 26] * 4 + [45 * 45 * 4]
+    assert HullPartitions(hull, 6, 0.95).deepest() is None and not HullPartitions(hull, 6, 0.95).jumped
 
 
 def test_a_pieces_start_is_round_about_its_odd_axis():
@@ -536,3 +541,50 @@ def test_the_unions_camera_columns_are_the_derivatives_of_its_residuals():
         assert roll or np.corrcoef(fd[:n][mine], J[:n, col][mine])[0, 1] > 0.9, col
         assert fd[n:] == pytest.approx(J[n:, col], rel=1e-6, abs=1e-6)
     assert np.count_nonzero(J[:n, 22:]) > 0
+
+
+def test_the_unions_outside_rows_and_their_derivatives():
+    """UnionResiduals with OutsideField: one row per outline sample (parts x views x directions), the pixels
+    it lies outside its view's silhouette; a part drawn out past the silhouette is charged for it, and the
+    rows' Jacobian (the sample moved along its direction by its support's change) follows central
+    differences."""
+    from stages.geometry.silhouette_field import OutsideField
+    from stages.parts import UnionResiduals
+    from stages.refine import RefineOptions, prepare_view
+
+    sc, vs, masks = capture(L_shape())
+    sil = [prepare_view(m, v.camera, v.world_from_camera, v.name, RefineOptions()) for m, v in zip(masks, vs.views)]
+    fields = [OutsideField(m, v.camera) for m, v in zip(masks, vs.views)]
+    X = np.array([[0.075, 0.02, 0.02, 0.3, 0.3, 0, 0, 0, 0.0, 0, 0.02],
+                  [0.02, 0.02, 0.075, 0.3, 0.3, 0, 0, 0, 0.055, 0, 0.075]])
+    centre, scale = X[:, 8:11].mean(axis=0), 0.1
+    model = UnionResiduals(sil, centre, scale, [sq.rotation(x) for x in X], fields=fields)
+    th = np.concatenate([np.r_[x[0:3] / scale, x[3:5], np.zeros(3), (x[8:11] - centre) / scale] for x in X])
+    n, m = model.n_data, 2 * len(sil) * model.k
+    r, J = model(th, jac=True)
+    assert r.shape == (n + m,) and J.shape == (n + m, 22)
+    assert np.percentile(r[n:], 90) < 1.0        # the L's own boxes: hardly a sample outside
+    long = th.copy()
+    long[0] *= 1.3                               # the bar drawn out 30 % (2.2 cm each way)
+    r_long = model(long)
+    assert r_long[n:].sum() > 5 * max(r[n:].sum(), 1.0) and r_long[n:].max() > 20
+    off = th * (1 + np.random.default_rng(5).normal(0, 0.03, len(th)))
+    off[0] *= 1.15
+    r, J = model(off, jac=True)
+    out = np.flatnonzero(r[n:] > 0.5) + n
+    assert len(out) > 20
+    # the rows count a sample's motion along its direction only (UnionResiduals._outside): they follow the
+    # differences in every column (correlation), and closely where the term matters, the bar drawn out or moved
+    # along its length (a1, px: the samples at its ends move along their directions)
+    for col in (0, 2, 8, 10, 11, 19):             # sizes and centres of both parts
+        h = 1e-6
+        up, down = off.copy(), off.copy()
+        up[col] += h
+        down[col] -= h
+        fd = (model(up)[out] - model(down)[out]) / (2 * h)
+        big = np.abs(J[out, col]) > 1e-3 * np.abs(J[out, col]).max(initial=0)
+        assert big.sum() > 5, col
+        assert np.corrcoef(fd, J[out, col])[0, 1] > 0.6, col
+        if col in (0, 8):
+            assert np.median(fd[big] / J[out, col][big]) == pytest.approx(1.0, abs=0.2), col
+            assert (np.sign(fd[big]) == np.sign(J[out, col][big])).all(), col

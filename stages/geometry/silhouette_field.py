@@ -1,0 +1,82 @@
+"""How far outside a silhouette a point of a view's normalized image plane lies, in pixels.
+
+The union refinement (``stages.parts``) measures the silhouette's boundary points against the
+union's outline; this field measures the other way, the union's outline against the silhouette,
+so that a part reaching past the silhouette (a stool's leg drawn out along a ghost of the visual
+hull) costs what it covers outside.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+class OutsideField:
+    """The distance (pixels) from a point of the undistorted normalized plane to the silhouette
+    ``mask`` (H, W) bool of ``camera``: 0 inside, growing outside, with its gradient.
+
+    Sampled on a grid of one-pixel steps (1 / focal) over the silhouette's box padded by
+    ``pad`` of its diagonal (and 8 pixels); beyond the grid the distance grows as the distance
+    to the grid's nearest point."""
+
+    def __init__(self, mask, camera, pad=0.35):
+        mask = np.asarray(mask, bool)
+        rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+        self.f = float(camera.focal)
+        self.step = 1.0 / self.f
+        self.empty = len(rows) == 0   # nothing to be outside of: every point costs nothing
+        if self.empty:
+            return
+        margin = pad * float(np.hypot(rows[-1] - rows[0], cols[-1] - cols[0])) + 8.0
+        x0, x1, y0, y1 = cols[0] - margin, cols[-1] + margin, rows[0] - margin, rows[-1] + margin
+        t = np.linspace(0.0, 1.0, 33)
+        edge = np.concatenate([np.column_stack([x0 + t * (x1 - x0), np.full_like(t, y0)]),
+                               np.column_stack([x0 + t * (x1 - x0), np.full_like(t, y1)]),
+                               np.column_stack([np.full_like(t, x0), y0 + t * (y1 - y0)]),
+                               np.column_stack([np.full_like(t, x1), y0 + t * (y1 - y0)])])
+        q = camera.pixels_to_normalized(edge)
+        lo, hi = q.min(axis=0), q.max(axis=0)
+        nx, ny = (np.ceil((hi - lo) / self.step).astype(int) + 1).tolist()
+        gx, gy = np.meshgrid(lo[0] + self.step * np.arange(nx), lo[1] + self.step * np.arange(ny))
+        px = np.rint(camera.normalized_to_pixels(np.column_stack([gx.ravel(), gy.ravel()]))).astype(np.int64)
+        H, W = mask.shape
+        ok = (px[:, 0] >= 0) & (px[:, 0] < W) & (px[:, 1] >= 0) & (px[:, 1] < H)
+        inside = np.zeros(len(px), bool)
+        inside[ok] = mask[px[ok, 1], px[ok, 0]]
+        inside = inside.reshape(ny, nx)
+        # distance to the nearest inside cell, less half a cell: the outline runs midway between
+        D = cv2.distanceTransform((~inside).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        self.D = np.maximum(D - 0.5, 0.0).astype(float) if inside.any() else np.zeros_like(D, float)
+        self.origin = lo
+        self.gy, self.gx = np.gradient(self.D)   # pixels per cell = pixels per pixel
+
+    def __call__(self, q):
+        """(distance (N,) pixels, gradient (N, 2) pixels per normalized unit) at (N, 2) normalized
+        points; NaN points give 0 and no gradient."""
+        q = np.asarray(q, float).reshape(-1, 2)
+        if self.empty:
+            return np.zeros(len(q)), np.zeros((len(q), 2))
+        good = np.isfinite(q).all(axis=1)
+        c = np.where(good[:, None], (q - self.origin) / self.step, 0.0)
+        ny, nx = self.D.shape
+        cc = np.column_stack([np.clip(c[:, 0], 0, nx - 1), np.clip(c[:, 1], 0, ny - 1)])
+        beyond = c - cc
+        i0 = np.minimum(np.floor(cc).astype(int), [max(nx - 2, 0), max(ny - 2, 0)])
+        i1 = np.minimum(i0 + 1, [nx - 1, ny - 1])
+        fx, fy = (cc - i0).T
+        d = self._bilinear(self.D, i0, i1, fx, fy)
+        g = np.column_stack([self._bilinear(self.gx, i0, i1, fx, fy), self._bilinear(self.gy, i0, i1, fx, fy)])
+        out = np.linalg.norm(beyond, axis=1)
+        far = out > 0
+        d[far] += out[far]
+        g[far] = beyond[far] / out[far, None]
+        d[~good] = 0.0
+        g[~good] = 0.0
+        return d, g * self.f
+
+    @staticmethod
+    def _bilinear(A, i0, i1, fx, fy):
+        a00, a01 = A[i0[:, 1], i0[:, 0]], A[i0[:, 1], i1[:, 0]]
+        a10, a11 = A[i1[:, 1], i0[:, 0]], A[i1[:, 1], i1[:, 0]]
+        return (1 - fy) * ((1 - fx) * a00 + fx * a01) + fy * ((1 - fx) * a10 + fx * a11)
