@@ -20,7 +20,12 @@ decides whether more parts are needed, and which:
    the silhouettes: the signed distance of a boundary point to the union's outline
    is the smallest of its distances to the parts' outlines (each part's outline is
    convex and analytic: ``refine.Projector``), under the same robust loss as the
-   one-part refinement, with analytic Jacobians.
+   one-part refinement, with analytic Jacobians; and the other way, each part's outline
+   samples are charged the pixels they lie outside their silhouette
+   (``stages.geometry.silhouette_field.OutsideField``), so that a thin part cannot reach
+   past its silhouette for free. After a cut that freed several pieces at once (a stool's
+   legs), the cuts go past ``max_parts`` by ``EXTRA_PIECES`` and that partition is refined
+   and pruned as well (the over-cut).
 4. **Model selection.** A candidate with K parts replaces the one with fewer only
    when the silhouettes agree with it clearly better: the mean over views of the
    disagreement ``1 - IoU`` (the union's projection against the silhouette) must
