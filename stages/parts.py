@@ -924,6 +924,9 @@ class PartsGate:
     clearly_concave: bool = False   # forced, or the concavity is CLEARLY_CONCAVE times the threshold
 
 
+# a hull under CLEARLY_CONCAVE times --parts-concavity needs this many times --parts-gain-abs for more parts
+NEAR_CONVEX_GAIN = 2.0
+
 # a carved hull this many times deeper than --parts-concavity is hardly one superquadric's (test_parts' L:
 # 0.46, the threshold 0.04), while segmentation noise leaves a convex object's hull just
 # past the threshold (a standing cylinder, realistic: 0.053)
@@ -967,6 +970,11 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
                                          f"the largest piece of a silhouette outside it {lost:.3f} of it)",
                         time_s=time.perf_counter() - t0)
             return PartsDecision(one, info)
+    if forced is None and not e1_opened and conc < CLEARLY_CONCAVE * opt.concavity:
+        # a hull just past the gate is most often a convex object's under segmentation noise (a standing
+        # cylinder's: 0.053), whose parts can absorb a few hundredths of disagreement: twice the absolute margin
+        opt = replace(opt, gain_abs=NEAR_CONVEX_GAIN * opt.gain_abs)
+        info.update(rule=_selection_rule(opt, forced), near_convex_margin=opt.gain_abs)
     hull = visual_hull(masks, views, points, opt.voxels, plane)
     fields = [OutsideField(m, v.camera) for m, v in zip(masks, views)] if opt.outside > 0 else None
     max_k = forced or opt.max_parts

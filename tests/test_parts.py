@@ -624,3 +624,20 @@ def test_a_stool_seen_from_three_views_is_cut_past_max_parts_then_pruned(monkeyp
     monkeypatch.setattr(parts_module, "EXTRA_PIECES", 0)
     before = reconstruct_viewset(cap.views, ReconstructOptions(), masks=cap.masks)
     assert "over-cut" not in [t.get("start") for t in before.parts_info["tried"]] and union(before) < 0.6
+
+
+@pytest.mark.slow
+def test_a_hull_just_past_the_gate_needs_twice_the_margin():
+    """A standing cylinder among clutter, segmented (tests/test_grasp.py's grasp scene): its carved hull is
+    just past the gate (concavity 0.053, under twice 0.04) and one superquadric disagrees with the views by
+    0.032; three parts refined with the outline's outside charge met them to 0.019, a fall of 0.0125, past the
+    0.01 margin: the cylinder was split in three (confidence 0.11). Under twice the concavity the margin is
+    doubled, and it stays one part."""
+    from stages.sim.grasp_scenes import HOLDABLE, reconstruct_scene, suite
+
+    (name, doc), = [(n, d) for n, d in suite([900], HOLDABLE) if n.startswith("cylinder-standing")]
+    _, rec = reconstruct_scene(doc, "realistic")
+    info = rec.parts_info
+    assert PartsOptions().concavity <= info["concavity"] < 2 * PartsOptions().concavity
+    assert info["near_convex_margin"] == pytest.approx(2 * PartsOptions().gain_abs)
+    assert len(rec.parts) == 1 and rec.quality["confidence"] > 0.8, info["tried"]
