@@ -48,7 +48,8 @@ def test_one_superquadric_objects_score_high(results):
 
 def test_objects_no_superquadric_describes_score_clearly_lower_and_warn(results):
     """One superquadric on an L scores clearly lower than on a box, and warns; --parts auto finds the L's two
-    parts (union IoU 0.975, measured), scored by the several-part model: 0.51 from three views."""
+    parts (union IoU 0.967, measured; 0.975 before the parts' outlines were charged outside the silhouettes),
+    scored by the several-part model: 0.61 from three views."""
     from test_parts import union_iou
 
     from stages.confidence import confidence_from
@@ -70,7 +71,7 @@ def test_objects_no_superquadric_describes_score_clearly_lower_and_warn(results)
     lo, hi = np.minimum(r.points.min(0), V.min(0)) - 0.02, np.maximum(r.points.max(0), V.max(0)) + 0.02
     iou = union_iou(r.parts, sc.solid, lo, hi)
     print(f"L as parts: {len(r.parts)}, union IoU {iou:.3f}, confidence {r.quality['confidence']:.2f}")
-    assert len(r.parts) > 1 and r.quality["parts"] == len(r.parts) and iou > 0.97
+    assert len(r.parts) > 1 and r.quality["parts"] == len(r.parts) and iou > 0.96
     assert r.quality["confidence"] == confidence_from(r.quality["features"], len(r.parts)) > one.quality["confidence"]
 
 
