@@ -95,10 +95,10 @@ class PartsOptions:
                               max=10_000, prefixed=True)
     polish_evals: int = option(60, "Parts: evaluations refining the chosen parts further (0: none) ...", min=0,
                                max=10_000, prefixed=True)
-    outside: float = option(1.0, "Parts: the weight of the union's outline outside each silhouette (pixels "
-                            "past it) beside the silhouette's boundary against the outline (0: that side only; "
-                            "a thin part could then reach far past its silhouette at little cost).", min=0.0,
-                            max=100.0, prefixed=True)
+    outside: float = option(1.0, "Parts: the weight of the pixels each part's outline lies outside the "
+                            "silhouettes, beside the silhouettes' boundary measured to the union's outline (0: "
+                            "that side only; a thin part could then reach far past its silhouette at little "
+                            "cost).", min=0.0, max=100.0, prefixed=True)
     restart_evals: int = option(20, "Parts: ... in solves of at most this many, each started afresh where the last "
                                 "ended, while they lower the cost.", min=1, max=10_000, prefixed=True)
 
@@ -835,7 +835,8 @@ EXTRA_PIECES = 3
 
 def _over_cut(partitions, best, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields):
     """After a jumping cut: the deepest partition (more pieces than ``--max-parts``) refined as a union
-    and pruned; weighed by the rule when the pruning brought it within ``--max-parts``. Returns the best."""
+    and pruned (its largest ``--max-parts`` parts refined again if the pruning left more), then weighed by
+    the rule against ``best``. Returns the best."""
     pieces = partitions.deepest()
     if pieces is None:
         return best
@@ -976,7 +977,11 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
         opt = replace(opt, gain_abs=NEAR_CONVEX_GAIN * opt.gain_abs)
         info.update(rule=_selection_rule(opt, forced), near_convex_margin=opt.gain_abs)
     hull = visual_hull(masks, views, points, opt.voxels, plane)
-    fields = [OutsideField(m, v.camera) for m, v in zip(masks, views)] if opt.outside > 0 else None
+    # the outside charge keeps parts from reaching along the ghosts a concave hull leaves; a convex hull opened by
+    # the misfit or the unexplained share has none, and there it let a grown part absorb pose error (a box under
+    # 0.5 deg of pose error, the confidence suite's seed 600: two parts, IoU 0.873; without it one, 0.932)
+    fields = ([OutsideField(m, v.camera) for m, v in zip(masks, views)] if opt.outside > 0 and not e1_opened
+              else None)
     max_k = forced or opt.max_parts
     # forced: every piece may be cut (a fill fraction is never above 1.01); auto: only the least convex
     partitions = HullPartitions(hull, max_k, 1.01 if forced else opt.split_convexity, 0 if forced else EXTRA_PIECES)

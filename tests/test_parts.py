@@ -248,9 +248,7 @@ def test_a_mugs_handle_is_found_where_the_hull_looks_convex():
     (concavity 0.004), and one superquadric missed the handle (union IoU 0.952, no grasp: the body is wider
     than the gripper). Its views disagree with it by 0.046 (segmented silhouettes of one superquadric: at most
     0.031 on the realistic suite's tuning seeds), so parts are grown where the hull is unexplained: 2 parts,
-    0.965 (multi-part suite tuning seed 0, exact silhouettes, on the table; measured; 0.981 before the parts'
-    outlines were charged outside the silhouettes: the handle, hidden behind the body in two of the three
-    views, now sits a little differently, where the tuning seeds' mean rose 0.014)."""
+    0.981 (multi-part suite tuning seed 0, exact silhouettes, on the table; measured)."""
     from stages.sim import parts_suite as ps
 
     cap = ps.parts_capture(0, "ideal", "mug", 3, "table")
@@ -260,7 +258,7 @@ def test_a_mugs_handle_is_found_where_the_hull_looks_convex():
     assert len(res.parts) == 2 and all(t["start"] == "grow" for t in info["tried"][1:])
     lo = cap.scene.solid.mesh(24)[0].min(axis=0) - 0.02
     hi = cap.scene.solid.mesh(24)[0].max(axis=0) + 0.02
-    assert union_iou(res.parts, cap.scene.solid, lo, hi) > 0.955
+    assert union_iou(res.parts, cap.scene.solid, lo, hi) > 0.975
     one = reconstruct_viewset(cap.views, ReconstructOptions(support_plane=cap.support_plane,
                                                             parts=PartsOptions(misfit=1.0, unexplained=1.0)),
                              masks=cap.masks)
