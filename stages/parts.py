@@ -23,7 +23,7 @@ decides whether more parts are needed, and which:
    one-part refinement, with analytic Jacobians; and the other way, each part's outline
    samples are charged the pixels they lie outside their silhouette
    (``stages.geometry.silhouette_field.OutsideField``), so that a thin part cannot reach
-   past its silhouette for free. After a cut that freed several pieces at once (a stool's
+   past its silhouette for free (not on a convex hull the gate opened: no ghosts). After a cut that freed several pieces at once (a stool's
    legs), the cuts go past ``max_parts`` by ``EXTRA_PIECES`` and that partition is refined
    and pruned as well (the over-cut).
 4. **Model selection.** A candidate with K parts replaces the one with fewer only
