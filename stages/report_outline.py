@@ -10,6 +10,7 @@ import numpy as np
 from stages.formats.superquadric_file import as_parts
 from stages.geometry.masks import mask_iou
 from stages.geometry.outline import superquadric_outline
+from stages.geometry.silhouette_field import sample_bilinear
 
 def projected_outline(x, camera, world_from_camera, resolution=128):
     """The superquadric's outline in a view: a list of closed (M, 2) polygons in pixels.
@@ -46,12 +47,7 @@ def boundary_distances(outline_polygons, silhouette):
     pts = pts[inside]
     if not len(pts):
         return np.zeros(0)
-    x0 = np.clip(np.floor(pts[:, 0]).astype(int), 0, w - 2)
-    y0 = np.clip(np.floor(pts[:, 1]).astype(int), 0, h - 2)
-    fx, fy = pts[:, 0] - x0, pts[:, 1] - y0
-    d = (field[y0, x0] * (1 - fx) * (1 - fy) + field[y0, x0 + 1] * fx * (1 - fy)
-         + field[y0 + 1, x0] * (1 - fx) * fy + field[y0 + 1, x0 + 1] * fx * fy)
-    return np.abs(d)
+    return np.abs(sample_bilinear(field, pts))
 
 
 def outline_agreement(x, view, silhouette, resolution=128):

@@ -62,11 +62,8 @@ class OutsideField:
         ny, nx = self.D.shape
         cc = np.column_stack([np.clip(c[:, 0], 0, nx - 1), np.clip(c[:, 1], 0, ny - 1)])
         beyond = c - cc
-        i0 = np.minimum(np.floor(cc).astype(int), [max(nx - 2, 0), max(ny - 2, 0)])
-        i1 = np.minimum(i0 + 1, [nx - 1, ny - 1])
-        fx, fy = (cc - i0).T
-        d = self._bilinear(self.D, i0, i1, fx, fy)
-        g = np.column_stack([self._bilinear(self.gx, i0, i1, fx, fy), self._bilinear(self.gy, i0, i1, fx, fy)])
+        d = sample_bilinear(self.D, cc)
+        g = np.column_stack([sample_bilinear(self.gx, cc), sample_bilinear(self.gy, cc)])
         out = np.linalg.norm(beyond, axis=1)
         far = out > 0
         d[far] += out[far]
@@ -75,8 +72,14 @@ class OutsideField:
         g[~good] = 0.0
         return d, g * self.f
 
-    @staticmethod
-    def _bilinear(A, i0, i1, fx, fy):
-        a00, a01 = A[i0[:, 1], i0[:, 0]], A[i0[:, 1], i1[:, 0]]
-        a10, a11 = A[i1[:, 1], i0[:, 0]], A[i1[:, 1], i1[:, 0]]
-        return (1 - fy) * ((1 - fx) * a00 + fx * a01) + fy * ((1 - fx) * a10 + fx * a11)
+
+def sample_bilinear(field, xy):
+    """Bilinear samples (N,) of a grid ``field`` (H, W) at (N, 2) points (x, y) in cell units (cell centres
+    at integers), each within [0, W - 1] x [0, H - 1]."""
+    h, w = field.shape
+    x0 = np.clip(np.floor(xy[:, 0]).astype(int), 0, max(w - 2, 0))
+    y0 = np.clip(np.floor(xy[:, 1]).astype(int), 0, max(h - 2, 0))
+    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
+    fx, fy = xy[:, 0] - x0, xy[:, 1] - y0
+    return (field[y0, x0] * (1 - fx) * (1 - fy) + field[y0, x1] * fx * (1 - fy)
+            + field[y1, x0] * (1 - fx) * fy + field[y1, x1] * fx * fy)
