@@ -23,9 +23,9 @@ decides whether more parts are needed, and which:
    one-part refinement, with analytic Jacobians; and the other way, each part's outline
    samples are charged the pixels they lie outside their silhouette
    (``stages.geometry.silhouette_field.OutsideField``), so that a thin part cannot reach
-   past its silhouette for free (not on a convex hull the gate opened: no ghosts). After a cut that freed several pieces at once (a stool's
-   legs), the cuts go past ``max_parts`` by ``EXTRA_PIECES`` and that partition is refined
-   and pruned as well (the over-cut).
+   past its silhouette for free (not on a convex hull the gate opened: no ghosts). After a
+   cut that freed several pieces at once (a stool's legs), the cuts go past ``max_parts`` by
+   ``EXTRA_PIECES`` and that partition is refined and pruned as well (the over-cut).
 4. **Model selection.** A candidate with K parts replaces the one with fewer only
    when the silhouettes agree with it clearly better: the mean over views of the
    disagreement ``1 - IoU`` (the union's projection against the silhouette) must
@@ -445,6 +445,9 @@ class UnionResiduals:
         self.P = Projector(views, centre, scale)
         # the other way: each part's outline samples outside their view's silhouette (OutsideField), in pixels
         self.fields, self.outside_w = fields, float(outside_w)
+        self.vi_out = np.tile(np.repeat(np.arange(len(views)), k), len(R0s))   # each outline sample's view
+        self.u_out = np.tile(directions(k), (len(views) * len(R0s), 1))       # ... and its direction
+        self.rows_out = [self.vi_out == i for i in range(len(views))] if fields is not None else []
         # each camera's small turn (rad, its own frame) and shift (normalised) after the K blocks, with a
         # Gaussian prior: a correction of one sigma costs as much as prior_px at every boundary point of its view
         self.cams = camera_sigma is not None
@@ -486,11 +489,9 @@ class UnionResiduals:
         rows hold their nearest direction. (With the motion along the outline too, from the
         neighbouring directions' dh, the rows were exact to 1-12 %, and the tuning seeds' union IoU
         0.016 lower: the touching points of a boxy part jump between directions at its corners.)"""
-        vi = np.tile(self.vi_poly, self.K)
-        u = np.tile(self.u_all, (self.K, 1))
+        vi, u = self.vi_out, self.u_out
         D, G = np.zeros(len(vi)), np.zeros((len(vi), 2))
-        for i, field in enumerate(self.fields):
-            rows = vi == i
+        for field, rows in zip(self.fields, self.rows_out):
             D[rows], G[rows] = field(touch[rows])
         J = np.zeros((len(vi), ncols))
         sel = np.flatnonzero((D > 0) & np.isfinite(h))
