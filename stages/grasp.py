@@ -21,7 +21,10 @@ How candidates are made (all analytic on the superquadric):
 3. Depth: the closing line goes through the centre when the palm and the table
    allow, otherwise it moves towards the palm just enough that the palm clears
    the object and every gripper corner clears the support plane, each by
-   ``margin``; a candidate whose closing line would then leave the object, or
+   ``margin`` (one, two or three of them; and a last variant with a fifth of a margin to
+   the plane, for an object lying lower than the pads reach with more: its trials, whose
+   errors put the fingertips on the table, give it a low quality); a candidate whose
+   closing line would then leave the object, or
    whose pre-grasp opening (width + 2 ``clearance``, at most ``max_opening``)
    leaves less than 4 mm, is dropped. Nominal collisions (fingers' approach
    corridor, palm, plane) drop it too.
@@ -79,6 +82,7 @@ log = logging.getLogger("shapesil")
 CONFIDENT = 0.5          # a grasp at or above this quality is "confident"
 WIDTH_SLACK = 0.004      # m: contact width must be at most the opening minus this
 TABLE_CLEARANCE = 0.002  # m: every gripper corner at least this far above the plane
+LOW_ROOM_DIVISOR = 5     # the last depth variant keeps margin / this to the plane (a low object on a table)
 E_MAX = 1.98             # exponents are clipped below 2 (gradients stay finite)
 FIRST_SAMPLES = 16       # every candidate is tried on this many draws first ...
 PROMISING = 24           # ... and at least this many of the best on all of them
@@ -99,7 +103,8 @@ class GraspOptions:
     clearance: float = option(0.015, "Pre-grasp opening beyond the contact width, per side (m); at most the "
                               "gripper's max_opening.", min=0.0, max=1.0)
     margin: float = option(0.005, "Room kept between the palm and the object and between the gripper and the "
-                           "support plane when choosing the depth (m).", min=0.0, max=0.1)
+                           "support plane when choosing the depth (m); an object lying too low for it is also "
+                           "tried with a fifth of it to the plane.", min=0.0, max=0.1)
     samples: int = option(48, "Perturbed trials per candidate for the quality estimate.", min=1, max=4096)
     position_error: float = option(0.005, "RMS gripper-to-object position error the quality assumes (m).",
                                    min=0.0, max=0.1)
@@ -378,7 +383,8 @@ def _approach_frames(cl, width_c, R_sq, a, e, plane, g, opt, units_m):
 
 
 def _depth_variants(g, plane, R, z, centre, opening, wc, hz, back, margin, units_m):
-    """[(depth (N,), usable (N,) bool)] with one, two and three margins of room.
+    """[(depth (N,), usable (N,) bool)] with one, two and three margins of room, and a last one with a
+    fifth of a margin to the plane (for an object lying lower than the pads reach with more).
 
     Depth: the closing line through the centre, moved towards the palm as the palm and the plane need
     (the trials then choose between more bite and more room); a variant repeating an earlier depth is dropped."""
@@ -387,11 +393,12 @@ def _depth_variants(g, plane, R, z, centre, opening, wc, hz, back, margin, units
         h0 = lowest_corner(g, plane, R, np.broadcast_to(centre, z.shape), opening, wc, back)
         slope = z @ plane[:3]                            # corner heights change by slope * depth
     variants = []
-    for m in (margin, 2 * margin, 3 * margin):
+    for m, m_plane in ((margin, margin), (2 * margin, 2 * margin), (3 * margin, 3 * margin),
+                       (margin, margin / LOW_ROOM_DIVISOR)):
         d_hi = (g.finger_length - g.pad_length / 2 - m) - hz
         d_lo = np.full(len(z), -np.inf)
         if plane is not None:
-            need = TABLE_CLEARANCE * units_m + m
+            need = TABLE_CLEARANCE * units_m + m_plane
             down_going, up_going = slope < -1e-9, slope > 1e-9
             d_hi = np.where(down_going, np.minimum(d_hi, (h0 - need) / np.where(down_going, -slope, 1.0)), d_hi)
             d_lo = np.where(up_going, (need - h0) / np.where(up_going, slope, 1.0), d_lo)

@@ -620,6 +620,30 @@ def test_hammer_gets_grasps_on_its_handle():
         assert judge_record(obj, PANDA, gr)["ok"]
 
 
+def test_a_small_hammer_lying_flat_is_held_low_and_said_to_be_risky(monkeypatch):
+    """The suite's hammers lie 18-19 mm high (spent seed 770): a closing line a full margin above the pads' reach
+    leaves no bite, and every depth was refused ("too flat"). The last variant keeps a fifth of the margin to the
+    plane; the judge holds what it plans, and the quality says the table leaves little room."""
+    from stages.formats.solid_file import solid_from_dict
+
+    c = np.array([0.5, 0.1, 0.0093])
+    head = c + [0.09, 0, 0]
+    truth = solid_from_dict({"type": "union", "parts": [
+        {"type": "cylinder", "radius": 0.0093, "height": 0.18,
+         "pose": {"position": c.tolist(), "euler_zyz_deg": [0, 90, 0]}},
+        {"type": "box", "size": [0.018, 0.065, 0.018], "pose": {"position": head.tolist()}}]}, "small hammer")
+    X = np.array([[0.0093, 0.0093, 0.09, 0.05, 1.0, 0, np.pi / 2, 0, *c],
+                  [0.009, 0.0325, 0.009, 0.05, 0.05, 0, 0, 0, *head]])
+    obj = true_object(truth, TABLE)
+    plan = G.plan_grasps(X, PANDA, TABLE, CONFIDENT)
+    assert plan.grasps, plan.message
+    assert all(judge_record(obj, PANDA, gr)["ok"] for gr in plan.grasps[:3])
+    assert 0.1 < plan.grasps[0]["quality"] < 0.5     # 0.133 measured
+    monkeypatch.setattr(G, "LOW_ROOM_DIVISOR", 1.0)   # without the last variant: nothing
+    plan = G.plan_grasps(X, PANDA, TABLE, CONFIDENT)
+    assert not plan.grasps and "too flat" in plan.message
+
+
 def test_one_part_plan_is_the_same_as_a_stack_of_one():
     x = box_x((0.06, 0.04, 0.10))
     a, b = G.plan_grasps(x, PANDA, TABLE, CONFIDENT), G.plan_grasps(x[None], PANDA, TABLE, CONFIDENT)
