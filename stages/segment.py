@@ -35,9 +35,12 @@ Three methods, each a pure function from image(s) to bool mask(s):
        missed (a box face turned from the light) and drop same-coloured
        distractors elsewhere.
     4. At full resolution, pixels within a few pixels of the outline are assigned
-       to whichever local colour mean (object inside, background outside) they are
-       nearer: the mid-point rule, which puts the outline where an anti-aliased
-       edge is half covered.
+       to whichever side's colour they are nearer: the mid-point rule, which puts
+       the outline where an anti-aliased edge is half covered. Each side's colour is
+       both its local mean and the colour of its nearest pixels (a 3x3 mean there),
+       whichever is nearer: a cylinder's shaded flank is nearer the shade just inside
+       it than the mean of its lit face, and a shadow on the table nearer the table
+       beside it than the mean of the clutter around.
 
     With ``background`` images of the empty scene (same camera pose), step 1
     starts from the difference to the background and steps 3-4 use it as well.
@@ -467,6 +470,25 @@ def _grow(mask, bins, diff, holes, fg_model=None, shared=None, rounds=2):
     return fill_holes(mask) if holes == "fill" else mask
 
 
+NEAREST_BOX = 3   # px: the side's nearest colour is the mean of its pixels in this box around its nearest one
+
+
+def _nearest_colour(img, side, ys, xs):
+    """(N, 3) the colour of ``side``'s (H, W float 0/1) pixels nearest each (ys, xs): their mean in a
+    ``NEAREST_BOX`` box around the nearest one (one pixel's colour is noise and JPEG)."""
+    if not side.any():
+        return np.full((len(ys), img.shape[2]), np.inf)
+    num = cv2.boxFilter(img * side[..., None], -1, (NEAREST_BOX, NEAREST_BOX), normalize=False)
+    den = cv2.boxFilter(side, -1, (NEAREST_BOX, NEAREST_BOX), normalize=False)
+    # OpenCV numbers the zero pixels (here: the side's) in raster order, 1 up
+    _, label = cv2.distanceTransformWithLabels((side == 0).astype(np.uint8), cv2.DIST_L2, 5,
+                                               labelType=cv2.DIST_LABEL_PIXEL)
+    zy, zx = np.nonzero(side != 0)
+    near = label[ys, xs] - 1
+    iy, ix = zy[near], zx[near]
+    return num[iy, ix] / np.maximum(den[iy, ix], 1e-9)[:, None]
+
+
 def _refine(image, mask_work, background=None, holes="fill"):
     """Step 4: the outline at full resolution by the local mid-point rule."""
     H, W = image.shape[:2]
@@ -506,14 +528,16 @@ def _refine(image, mask_work, background=None, holes="fill"):
     pix = img[ys, xs]
     n_in = box(inner)[:, 0]
     mean_in = box(img * inner[..., None]) / np.maximum(n_in, 1e-9)[:, None]
-    d_in = ((pix - mean_in) ** 2).sum(axis=1)
+    d_in = np.minimum(((pix - mean_in) ** 2).sum(axis=1),
+                      ((pix - _nearest_colour(img, inner, ys, xs)) ** 2).sum(axis=1))
     if background is not None:
         d_out = ((pix - background[y0:y1, x0:x1][ys, xs].astype(np.float64)) ** 2).sum(axis=1)
         ok = n_in > 0
     else:
         n_out = box(outer)[:, 0]
         mean_out = box(img * outer[..., None]) / np.maximum(n_out, 1e-9)[:, None]
-        d_out = ((pix - mean_out) ** 2).sum(axis=1)
+        d_out = np.minimum(((pix - mean_out) ** 2).sum(axis=1),
+                           ((pix - _nearest_colour(img, outer, ys, xs)) ** 2).sum(axis=1))
         ok = (n_in > 0) & (n_out > 0)
     decided = np.where(ok, d_in < d_out, m[ys, xs] > 0)
     out = m > 0
