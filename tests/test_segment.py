@@ -85,7 +85,7 @@ def test_auto_is_accurate_for_every_colour(realistic, colour):
     for scene in (views[:3], views[3:]):
         masks = segment_auto([im for im, _ in scene])
         for m, (_, truth) in zip(masks, scene):
-            assert iou(m, truth) >= 0.97
+            assert iou(m, truth) >= 0.988    # the least of every colour 0.991 (dark) measured
 
 
 @pytest.mark.slow
@@ -101,7 +101,7 @@ def test_auto_copes_with_harsh_light_and_heavy_compression():
     views = render_all(scene_doc(COLOURS["blue"], OBJECTS[0], 5, render={"light_gradient": 1.0, "jpeg_quality": 40,
                                                                         "noise_sigma": 6.0, "distractors": 8}))
     masks = segment_auto([im for im, _ in views])
-    assert min(iou(m, t) for m, (_, t) in zip(masks, views)) >= 0.96
+    assert min(iou(m, t) for m, (_, t) in zip(masks, views)) >= 0.985   # 0.990 measured
 
 
 @pytest.mark.slow
@@ -122,7 +122,26 @@ def test_auto_with_an_empty_scene_image(monkeypatch):
 def test_auto_at_full_size():
     views = render_all(scene_doc(COLOURS["green"], OBJECTS[0], 2, size=(1280, 960)))
     masks = segment_auto([im for im, _ in views])
-    assert min(iou(m, t) for m, (_, t) in zip(masks, views)) >= 0.98
+    assert min(iou(m, t) for m, (_, t) in zip(masks, views)) >= 0.995   # 0.998 measured
+
+
+def test_auto_keeps_a_shaded_flank_darker_than_the_lit_face_is_from_the_background():
+    """A bar lit from above on a dull purple table, its colour falling to 0.3 of itself along its lower flank:
+    that flank is nearer the table than the mean of the bar's lit face, but near the shade just inside it
+    (step 4's nearest colour; with the local means alone the flank was lost: IoU 0.965)."""
+    rng = np.random.default_rng(3)
+    images, truths = [], []
+    for _ in range(3):
+        img = np.array([60.0, 30.0, 60.0]) + rng.normal(0, 10, (480, 640, 3))
+        truth = np.zeros((480, 640), bool)
+        truth[200:260, 160:480] = True
+        shade = np.linspace(1.0, 0.3, 60)[:, None, None]
+        img[200:260, 160:480] = np.array([150, 30, 200]) * shade + rng.normal(0, 4, (60, 320, 3))
+        images.append(np.clip(img, 0, 255).astype(np.uint8))
+        truths.append(truth)
+    for m, t in zip(segment_auto(images), truths):
+        assert iou(m, t) >= 0.99        # 0.996 measured
+        assert m[255:260, 200:440].mean() > 0.9
 
 
 def test_auto_on_one_view_of_a_textured_table():
