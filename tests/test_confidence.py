@@ -162,7 +162,12 @@ def test_the_confidence_predicts_on_held_out_scenes(suite):
     # an L-shape and two parts come back as several parts (issue 19), scored by the several-part model:
     # never 0.5 or more below IoU 0.85
     not_one = np.array([row[1] in ("L-shape", "two parts") for row in suite])
-    assert several[not_one].all() and not several[~not_one].any()
+    # a one-part object stays one part; only a blob merged into one view's silhouette may come back as a
+    # second part (the cylinder of seed 601 since session 27's segmentation: 2 parts at IoU 0.970, where one
+    # superquadric pulled by the blob had 0.893), and then the union must still be right
+    bad_view = np.array([row[0] == "one bad view" for row in suite])
+    assert several[not_one].all() and not several[~not_one & ~bad_view].any()
+    assert iou[several & ~not_one].min(initial=1.0) >= 0.95
     assert conf[iou < 0.85].max(initial=0.0) < 0.5
     assert spearmanr(conf, iou).correlation >= 0.6
 

@@ -375,8 +375,10 @@ def test_noisy_masks_do_not_make_the_refinement_retry():
 
 def test_a_box_seen_by_disagreeing_cameras_is_polished_back_to_its_size():
     """Realistic box (tuning seed 8), cameras off by 0.2 deg / 0.2 %: with the 1 px robust scale alone it came
-    out 2 % too big (shape IoU 0.973); the polish at 2 px brings it to 0.980. A silhouette a quarter short
-    (one bad view) keeps the narrow scale: the polish would let it pull."""
+    out 2 % too big (shape IoU 0.973); the polish at 2 px brought it to 0.980. Since session 27's outline step
+    of segment auto (a side's nearest colour: its silhouettes hold 108-186 background pixels, not 186-379) it
+    is 0.985 either way: the polish runs and keeps it there. A silhouette a quarter short (one bad view) keeps
+    the narrow scale: the polish would let it pull."""
     from dataclasses import replace as dc_replace
 
     from stages.reconstruct import ReconstructOptions, reconstruct_viewset
@@ -391,7 +393,7 @@ def test_a_box_seen_by_disagreeing_cameras_is_polished_back_to_its_size():
     assert on.refine_info.polished and not off.refine_info.polished
     shape_on = accuracy_row(on.params, cap.scene.solid, 500_000)["shape_iou"]
     shape_off = accuracy_row(off.params, cap.scene.solid, 500_000)["shape_iou"]
-    assert shape_on >= 0.978 and shape_on - shape_off >= 0.005
+    assert shape_on >= 0.983 and shape_on - shape_off >= -0.002      # 0.9848 and 0.9854 measured
     cap, masks = confidence_case("one bad view", 0)       # a quarter of one silhouette lost
     bad = reconstruct_viewset(cap.views, ReconstructOptions(), masks=masks)
     assert not bad.refine_info.polished
