@@ -39,8 +39,10 @@ Three methods, each a pure function from image(s) to bool mask(s):
        the outline where an anti-aliased edge is half covered. Each side's colour is
        both its local mean and the colour of its nearest pixels (a 3x3 mean there),
        whichever is nearer: a cylinder's shaded flank is nearer the shade just inside
-       it than the mean of its lit face, and a shadow on the table nearer the table
-       beside it than the mean of the clutter around.
+       it than the mean of its lit face, and a background pixel beside the object is
+       judged against the background right there, not only against the mean of the
+       clutter around (on the multi-part suite's realistic renders the silhouettes
+       took half as many background pixels).
 
     With ``background`` images of the empty scene (same camera pose), step 1
     starts from the difference to the background and steps 3-4 use it as well.
