@@ -144,6 +144,23 @@ def test_auto_keeps_a_shaded_flank_darker_than_the_lit_face_is_from_the_backgrou
         assert m[255:260, 200:440].mean() > 0.9
 
 
+def test_the_nearest_colour_is_the_colour_next_to_each_pixel():
+    """Step 4's nearest colour: each query pixel gets the 3x3 mean of the side's pixels around the side pixel
+    nearest it (OpenCV's labelled distance transform numbers the side's pixels in raster order)."""
+    from stages.segment import _nearest_colour
+
+    img = np.zeros((40, 60, 3), np.float32)
+    img[:, :20] = [10, 20, 30]       # the side: three bands of colour
+    img[:, 20:40] = [100, 0, 0]
+    img[:, 40:] = [0, 0, 200]
+    side = np.ones((40, 60), np.float32)
+    side[10:30, 5:55] = 0            # a hole the query pixels lie in
+    ys, xs = np.array([20, 20, 20, 11]), np.array([6, 30, 53, 30])
+    got = _nearest_colour(img, side, ys, xs)
+    np.testing.assert_allclose(got, [[10, 20, 30], [100, 0, 0], [0, 0, 200], [100, 0, 0]])
+    assert np.isinf(_nearest_colour(img, np.zeros_like(side), ys, xs)).all()
+
+
 def test_auto_on_one_view_of_a_textured_table():
     # one view has no cross-view check: fine without clutter touching the object
     (image, truth), = render_all(scene_doc(COLOURS["yellow"], OBJECTS[1], 6, size=(480, 360),
