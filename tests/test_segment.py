@@ -128,7 +128,7 @@ def test_auto_at_full_size():
 def test_auto_keeps_a_shaded_flank_darker_than_the_lit_face_is_from_the_background():
     """A bar lit from above on a dull purple table, its colour falling to 0.3 of itself along its lower flank:
     that flank is nearer the table than the mean of the bar's lit face, but near the shade just inside it
-    (step 4's nearest colour; with the local means alone the flank was lost: IoU 0.965)."""
+    (step 4's nearest colour; with the local means alone the flank was lost: IoU 0.957-0.973)."""
     rng = np.random.default_rng(3)
     images, truths = [], []
     for _ in range(3):
