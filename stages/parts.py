@@ -946,12 +946,34 @@ def parts_gate(points, options=None):
                      forced is not None or conc >= CLEARLY_CONCAVE * opt.concavity)
 
 
+def _convex_gate(one, masks, views, one_part_poses, opt, info):
+    """A convex hull's gate: one superquadric ``one`` (1, 11) is kept (``info["chosen"] = 1``) when it meets the
+    views to ``opt.misfit`` and leaves no piece of a silhouette over ``opt.unexplained`` outside it, judged
+    through ``one_part_poses`` (the cameras its refinement corrected; pose error is not misfit: a box under
+    0.5 deg, the confidence suite's seed 608, disagreed by 0.055 through the given poses, and two parts
+    absorbed it). Returns its disagreement through the given poses when those are the ones it was judged
+    through (the rule's count), else None (the rule counts it again through the given poses)."""
+    seen = views if one_part_poses is None else [replace(v, world_from_camera=T) for v, T in
+                                                 zip(views, one_part_poses)]
+    agree = np.array([iou_and_unexplained(one, m, v.camera, v.world_from_camera) for m, v in zip(masks, seen)])
+    info["one_part_disagreement"] = e1 = float(np.mean(1.0 - agree[:, 0]))   # ``disagreement``'s count
+    info["one_part_unexplained"] = lost = float(agree[:, 1].max())
+    if e1 <= opt.misfit and lost <= opt.unexplained:
+        info.update(chosen=1, reason=f"the carved hull is convex (concavity {info['concavity']:.3f} < "
+                                     f"{opt.concavity:g}) and one superquadric meets the views (disagreement "
+                                     f"{e1:.3f} <= {opt.misfit:g}, the largest piece of a silhouette outside it "
+                                     f"{lost:.3f} of it)")
+    return e1 if one_part_poses is None else None
+
+
 def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_options=None, plane=None,
-                 concavity=None, camera_sigma=None):
+                 concavity=None, camera_sigma=None, one_part_poses=None):
     """The parts that describe the object: from the one-part answer ``x1`` (11,), the carved
     cloud (N, 3), the silhouettes (masks, views; and their refinement form). For each number
     of parts K two starts are refined (the hull cut into K convex pieces, and the best K - 1
-    parts plus the hull they leave unexplained) and the better kept; then the rule decides."""
+    parts plus the hull they leave unexplained) and the better kept; then the rule decides.
+    ``one_part_poses`` ((4, 4) each): the cameras as the one-part refinement corrected them, through
+    which a convex hull's one superquadric is judged by the misfit and unexplained gates."""
     opt = options or PartsOptions()
     t0 = time.perf_counter()
     forced = opt.count()
@@ -963,14 +985,9 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
     info["concavity"] = conc = hull_concavity(points) if concavity is None else float(concavity)
     e1, e1_opened = None, forced is None and conc < opt.concavity
     if e1_opened:
-        agree = np.array([iou_and_unexplained(one, m, v.camera, v.world_from_camera) for m, v in zip(masks, views)])
-        info["one_part_disagreement"] = e1 = float(np.mean(1.0 - agree[:, 0]))   # ``disagreement``'s count
-        info["one_part_unexplained"] = lost = float(agree[:, 1].max())
-        if e1 <= opt.misfit and lost <= opt.unexplained:
-            info.update(chosen=1, reason=f"the carved hull is convex (concavity {conc:.3f} < {opt.concavity:g}) and "
-                                         f"one superquadric meets the views (disagreement {e1:.3f} <= {opt.misfit:g}, "
-                                         f"the largest piece of a silhouette outside it {lost:.3f} of it)",
-                        time_s=time.perf_counter() - t0)
+        e1 = _convex_gate(one, masks, views, one_part_poses, opt, info)
+        if info.get("chosen") == 1:
+            info["time_s"] = time.perf_counter() - t0
             return PartsDecision(one, info)
     if forced is None and not e1_opened and conc < CLEARLY_CONCAVE * opt.concavity:
         # a hull just past the gate is most often a convex object's under segmentation noise (a standing

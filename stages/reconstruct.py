@@ -170,8 +170,11 @@ def refine_on_views(x_thesis, masks, views, opt, plane=None, calibration=None, p
         log_refine(refine_info, t["refine"])
         if gate.asked:
             t0 = time.perf_counter()
+            poses = (refine_info.world_from_camera([v.name for v in views])
+                     if refine_info is not None and refine_info.camera_corrections else None)
             decision = choose_parts(_canonical(x1, plane), points, masks, views, silhouettes, opt.parts, opt.refine,
-                                    plane, concavity=gate.concavity, camera_sigma=_camera_sigma(refine_info, views))
+                                    plane, concavity=gate.concavity, camera_sigma=_camera_sigma(refine_info, views),
+                                    one_part_poses=poses)
             parts_info = decision.info
             t["parts"] = time.perf_counter() - t0
             if len(decision.parts) > 1:

@@ -653,3 +653,24 @@ def test_a_hull_just_past_the_gate_needs_twice_the_margin(monkeypatch):
     monkeypatch.setattr(parts_module, "NEAR_CONVEX_GAIN", 1.0)
     _, rec = reconstruct_scene(doc, "realistic", o)
     assert len(rec.parts) > 1, rec.parts_info["tried"]                            # 3 parts, confidence 0.35
+
+
+@pytest.mark.slow
+def test_a_convex_hull_is_judged_through_the_cameras_its_one_part_corrected(monkeypatch):
+    """A box of the confidence suite under 0.5 deg / 0.5 % of pose error (held-out seed 608): its hull is convex,
+    and through the given poses its one superquadric disagreed with the views by 0.055, past the misfit gate;
+    two parts then absorbed the pose error (union IoU 0.928, confidence 0.47). Through the cameras its own
+    refinement corrected it disagrees by 0.009: one part, 0.969."""
+    from stages import reconstruct as reconstruct_module
+    from stages.sim.realistic_suite import accuracy_row, confidence_case
+
+    cap, masks = confidence_case("pose 0.5 deg", 608)
+    r = reconstruct_viewset(cap.views, ReconstructOptions(), masks=masks)
+    info = r.parts_info
+    assert info["concavity"] < PartsOptions().concavity and info["one_part_disagreement"] < 0.02   # 0.009
+    assert len(r.parts) == 1 and accuracy_row(r.parts, cap.scene.solid, 500_000)["iou"] > 0.96   # 0.969
+    original = reconstruct_module.choose_parts
+    monkeypatch.setattr(reconstruct_module, "choose_parts",
+                        lambda *a, **k: original(*a, **{**k, "one_part_poses": None}))
+    r = reconstruct_viewset(cap.views, ReconstructOptions(), masks=masks)
+    assert r.parts_info["one_part_disagreement"] > PartsOptions().misfit and len(r.parts) == 2
