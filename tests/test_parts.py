@@ -269,8 +269,9 @@ def test_a_mugs_handle_is_found_where_the_hull_looks_convex():
 def test_a_small_handle_that_one_superquadric_leaves_out_of_one_view_is_found():
     """Five views of a mug with a small handle: the hull is convex to the gate (concavity 0.040) and one
     superquadric's views disagree by 0.028 only (under --parts-misfit), but one piece of a view's silhouette
-    outside it holds 7.0 % of that silhouette (the single-part suites leave none: what they leave outside is
-    slivers along the outline, which the opening removes): parts are grown, 2, union IoU 0.994 (one
+    outside it holds 6.9 % of that silhouette (through the cameras the one-part refinement corrected; 7.0 %
+    through the given poses. The single-part suites leave none: what they leave outside is
+    slivers along the outline, which the opening removes). Parts are grown, 2, union IoU 0.994 (one
     superquadric 0.980, and no grasp: the body is wider than the gripper).
     Multi-part suite tuning seed 11 as a mug, exact silhouettes, on the table; measured."""
     from stages.sim import parts_suite as ps
@@ -287,7 +288,7 @@ def test_a_small_handle_that_one_superquadric_leaves_out_of_one_view_is_found():
     one = reconstruct_viewset(cap.views, ReconstructOptions(support_plane=cap.support_plane,
                                                             parts=PartsOptions(unexplained=1.0)), masks=cap.masks)
     assert len(one.parts) == 1
-    assert "the largest piece of a silhouette outside it 0.070 of it" in one.parts_info["reason"]
+    assert "the largest piece of a silhouette outside it 0.069 of it" in one.parts_info["reason"]
     assert union_iou(one.parts, cap.scene.solid, lo, hi) < 0.985
 
 
