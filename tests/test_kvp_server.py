@@ -184,7 +184,12 @@ def test_drop_and_restart(proxy):
     with socket.create_connection((proxy.host, proxy.port)) as s:
         proxy.drop()
         s.settimeout(5)
-        assert s.recv(16) == b""
+        # an accepted connection is closed (EOF); one still in the listener's backlog when the listener closes
+        # is reset by the kernel (seen once under a loaded CI machine): both are the network going away
+        try:
+            assert s.recv(16) == b""
+        except ConnectionResetError:
+            pass
     wait_until(lambda: proxy._listener is None, 5, "the listener to close")
     with pytest.raises(OSError):
         socket.create_connection((proxy.host, proxy.port), timeout=1).close()
