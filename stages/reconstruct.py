@@ -170,11 +170,9 @@ def refine_on_views(x_thesis, masks, views, opt, plane=None, calibration=None, p
         log_refine(refine_info, t["refine"])
         if gate.asked:
             t0 = time.perf_counter()
-            poses = (refine_info.world_from_camera([v.name for v in views])
-                     if refine_info is not None and refine_info.camera_corrections else None)
             decision = choose_parts(_canonical(x1, plane), points, masks, views, silhouettes, opt.parts, opt.refine,
                                     plane, concavity=gate.concavity, camera_sigma=_camera_sigma(refine_info, views),
-                                    one_part_poses=poses)
+                                    one_part_poses=_corrected_poses(refine_info, views))
             parts_info = decision.info
             t["parts"] = time.perf_counter() - t0
             if len(decision.parts) > 1:
@@ -196,9 +194,9 @@ def refine_on_views(x_thesis, masks, views, opt, plane=None, calibration=None, p
     if opt.quality:
         t0 = time.perf_counter()
         poses = [v.world_from_camera for v in views]
-        if len(X) == 1 and refine_info and refine_info.camera_corrections:
-            poses = list(refine_info.world_from_camera([v.name for v in views]))
-        elif len(X) > 1 and union_poses is not None:
+        if len(X) == 1:
+            poses = _corrected_poses(refine_info, views) or poses
+        elif union_poses is not None:
             poses = list(union_poses)
         quality = quality_block(X[0] if len(X) == 1 else X, masks, views, poses=poses, refine_info=refine_info)
         warnings += quality_warnings(quality)
@@ -207,6 +205,13 @@ def refine_on_views(x_thesis, masks, views, opt, plane=None, calibration=None, p
                  quality["worst_view"], quality["worst_view_iou"], quality["view_coverage"], quality["confidence"],
                  1000 * t["quality"])
     return X, refine_info, parts_info, quality, warnings, t
+
+
+def _corrected_poses(refine_info, views):
+    """[(4, 4)] world_from_camera of ``views`` as the one-part refinement corrected them; None if it corrected none."""
+    if refine_info is None or not refine_info.camera_corrections:
+        return None
+    return list(refine_info.world_from_camera([v.name for v in views]))
 
 
 def _camera_sigma(refine_info, views):
