@@ -26,6 +26,8 @@ decides whether more parts are needed, and which:
    past its silhouette for free (not on a convex hull the gate opened: no ghosts). After a
    cut that freed several pieces at once (a stool's legs), the cuts go past ``max_parts`` by
    ``EXTRA_PIECES`` and that partition is refined and pruned as well (the over-cut).
+   A part the silhouettes do not need (removing it changes their disagreement by under a
+   quarter of ``gain_abs``) is pruned, from every candidate and from the polished union.
 4. **Model selection.** A candidate with K parts replaces the one with fewer only
    when the silhouettes agree with it clearly better: the mean over views of the
    disagreement ``1 - IoU`` (the union's projection against the silhouette) must
@@ -764,17 +766,18 @@ def drop_unseen(X, views):
     return X[seen] if seen.any() else X
 
 
-def prune_parts(X, masks, views, tolerance, small=0.1):
-    """Drop parts the silhouettes do not need: a part no view sees (``seen_parts``), and a part under
-    ``small`` of the union's volume (a ghost of the visual hull that the refinement shrank, or one hidden
-    inside another) whose removal changes the disagreement by less than ``tolerance``. Returns (parts,
-    their disagreement)."""
+def prune_parts(X, masks, views, tolerance):
+    """Drop parts the silhouettes do not need: a part no view sees (``seen_parts``), and then, smallest
+    first, any part whose removal changes the disagreement by less than ``tolerance``: a ghost of the
+    visual hull that the refinement shrank, one hidden inside another, or one that every view sees only
+    against other parts (an upside-down stool on a table, five views: a block on the seat between the
+    legs, 45 % of the union's volume, hidden behind the seat from above; with it the union IoU was 0.64,
+    without it 0.94, the disagreement unchanged). Returns (parts, their disagreement)."""
     X = drop_unseen(X, views)
     e = disagreement(X, masks, views)
-    vols = np.array([sq.volume_of(x) for x in X])
     keep = list(range(len(X)))
-    for j in np.argsort(vols):
-        if len(keep) == 1 or vols[j] > small * vols.sum():
+    for j in np.argsort([sq.volume_of(x) for x in X]):
+        if len(keep) == 1:
             break
         trial = [i for i in keep if i != j]
         ej = disagreement(X[trial], masks, views)
@@ -891,9 +894,14 @@ def _polish(best, masks, views, silhouettes, opt, refine_options, plane, info, c
                 zip(views, cams)]
         rinfo["camera_turn_deg"] = [float(np.degrees(np.linalg.norm(c[:3]))) for c in cams]
         rinfo["camera_shift"] = [float(np.linalg.norm(c[3:])) for c in cams]
-    if np.all(np.isfinite(Xp)):
-        Xp = drop_unseen(Xp, seen)   # a part may drift out of sight in the polish too
-    ep = disagreement(Xp, masks, seen) if np.all(np.isfinite(Xp)) else math.inf
+    ep = math.inf
+    if np.all(np.isfinite(Xp)) and opt.count() is None:
+        # a part may drift out of sight in the polish, or behind the others (a stool on a table, five views: a
+        # part 35 % of the union polished into the space under the seat; pruned, the union IoU 0.73 -> 0.90)
+        Xp, ep = prune_parts(Xp, masks, seen, 0.25 * opt.gain_abs)
+    elif np.all(np.isfinite(Xp)):
+        Xp = drop_unseen(Xp, seen)
+        ep = disagreement(Xp, masks, seen)
     kept = ep <= best[1] + 0.25 * opt.gain_abs
     info["polish"] = {"disagreement": ep, "kept": bool(kept), "cameras_corrected": cams is not None,
                       "refine": rinfo}

@@ -177,6 +177,39 @@ def test_a_part_no_view_sees_is_dropped():
     assert np.array_equal(prune_parts(behind[None], masks, vs.views, 0.0025)[0], behind[None])   # the last stays
 
 
+# an upside-down stool on the table (multi-part suite seed 887, five views, exact silhouettes) as a session's union
+# refinement found it: a block on the seat between the legs (45 % of the union's volume), the seat, four legs
+STOOL_887_FOUND = np.array([
+    [0.0948, 0.0918, 0.0323, 0.513, 0.5346, 2.3648, 0.0779, -2.0884, 0.6124, -0.0414, 0.036],
+    [0.1419, 0.1419, 0.0139, 0.0121, 0.9998, 0.0, 0.0, 0.0, 0.6284, -0.0386, 0.014],
+    [0.018, 0.014, 0.1006, 0.237, 1.355, 1.2806, 0.0, 0.0, 0.7128, -0.1058, 0.1415],
+    [0.0165, 0.0165, 0.0904, 0.0455, 1.8272, -0.6726, 0.0, 0.0, 0.5611, -0.1229, 0.1506],
+    [0.0118, 0.0118, 0.0957, 0.0445, 0.0284, -1.4503, 0.0, 0.0, 0.6952, 0.0456, 0.1453],
+    [0.0121, 0.0119, 0.0887, 0.0472, 0.0914, -1.4514, 0.0, 0.0, 0.5441, 0.0285, 0.1523]])
+
+
+def test_a_large_part_every_view_sees_only_against_the_others_is_pruned():
+    """Seen from above, the block on an upside-down stool's seat between its legs lies inside the seat's
+    outline in all five views: the silhouettes are the same without it (disagreement 0.0078 either way), and
+    the union IoU is 0.64 with it, 0.94 without. The pruning drops it though it is 45 % of the union (it had
+    dropped only parts under a tenth), and keeps the seat and the four legs, each needed by 0.04 or more."""
+    from stages.parts import disagreement, prune_parts
+    from stages.sim import parts_suite as ps
+
+    cap = ps.parts_capture(887, "ideal", "stool", 5, "table")
+    vols = [sq.volume_of(x) for x in STOOL_887_FOUND]
+    assert vols[0] > 0.4 * sum(vols)
+    e = disagreement(STOOL_887_FOUND, cap.masks, cap.views.views)
+    kept, ek = prune_parts(STOOL_887_FOUND, cap.masks, cap.views.views, 0.25 * PartsOptions().gain_abs)
+    assert np.array_equal(kept, STOOL_887_FOUND[1:]) and ek - e < 0.001
+    for j in range(len(kept)):   # every part left is needed
+        assert disagreement(np.delete(kept, j, 0), cap.masks, cap.views.views) - ek > 0.04
+    lo = cap.scene.solid.mesh(24)[0].min(axis=0) - 0.02
+    hi = cap.scene.solid.mesh(24)[0].max(axis=0) + 0.02
+    assert union_iou(STOOL_887_FOUND, cap.scene.solid, lo, hi) < 0.66
+    assert union_iou(kept, cap.scene.solid, lo, hi) > 0.92
+
+
 @pytest.mark.slow
 def test_several_parts_without_camera_corrections():
     """With the poses taken as exact (no camera prior), the union's polish corrects no camera, writes no
@@ -608,7 +641,8 @@ def test_a_stool_seen_from_three_views_is_cut_past_max_parts_then_pruned(monkeyp
     """Three views of a stool in the air (the multi-part suite's tuning seed 7, exact silhouettes): the cut under
     the seat frees the legs with ghosts between them, some pieces holding two legs and a ghost, which the cuts
     up to --max-parts never separate; the over-cut goes three pieces further, refines and prunes that partition,
-    and finds the stool (measured: union IoU 0.804, five or six parts; without it 0.47)."""
+    and finds the stool (measured: union IoU 0.802, five or six parts; without it 0.66, four parts: 0.47 while
+    only parts under a tenth of the union were pruned)."""
     from stages import parts as parts_module
     from stages.sim import parts_suite as ps
 
@@ -626,7 +660,7 @@ def test_a_stool_seen_from_three_views_is_cut_past_max_parts_then_pruned(monkeyp
     assert union(res) > 0.78
     monkeypatch.setattr(parts_module, "EXTRA_PIECES", 0)
     before = reconstruct_viewset(cap.views, ReconstructOptions(), masks=cap.masks)
-    assert "over-cut" not in [t.get("start") for t in before.parts_info["tried"]] and union(before) < 0.6
+    assert "over-cut" not in [t.get("start") for t in before.parts_info["tried"]] and union(before) < 0.7
 
 
 @pytest.mark.slow
