@@ -839,17 +839,22 @@ EXTRA_PIECES = 3
 
 def _over_cut(partitions, best, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields):
     """After a jumping cut: the deepest partition (more pieces than ``--max-parts``) refined as a union
-    and pruned (its largest ``--max-parts`` parts refined again if the pruning left more), then weighed by
-    the rule against ``best``. Returns the best."""
+    and pruned (if the pruning left more than ``--max-parts``, the parts the silhouettes miss least dropped
+    one at a time down to it, and those refined again), then weighed by the rule against ``best``. Returns the
+    best."""
     pieces = partitions.deepest()
     if pieces is None:
         return best
     X0 = np.array([moment_superquadric(hull.centres(p)) for p in pieces])
     ek, _, X, bk = _best_start([("over-cut", X0)], len(pieces), masks, views, silhouettes, opt, refine_options,
                                plane, None, tried, fields)
-    if len(X) > opt.max_parts:   # still too many after the pruning: the largest, refined again
-        X = X[np.argsort([-sq.volume_of(x) for x in X])[:opt.max_parts]]
-        ek, _, X, bk = _best_start([("over-cut, largest", X)], len(pieces), masks, views, silhouettes, opt,
+    if len(X) > opt.max_parts:
+        # by need, not by size (the largest had been kept: a stool from three views in the air, its seat cut in
+        # three and a ghost, kept all four and lost two legs: IoU 0.54; by need 0.72)
+        while len(X) > opt.max_parts:
+            X = np.delete(X, int(np.argmin([disagreement(np.delete(X, j, 0), masks, views) for j in range(len(X))])),
+                          0)
+        ek, _, X, bk = _best_start([("over-cut, most needed", X)], len(pieces), masks, views, silhouettes, opt,
                                    refine_options, plane, None, tried, fields)
     return rule_step(best, (X, ek, bk), opt, None, 0, fewer_slack=0.25 * opt.gain_abs)[0]
 
