@@ -1028,9 +1028,13 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
             # by as many parts agreeing a few thousandths better (the tuning scenes), which the polish does too
             break
         # a convex hull opened by the misfit or the unexplained share: parts only where the hull is unexplained
-        # (a voxelised ellipsoid fills under split_convexity of its hull, and its cut absorbed a segmentation error)
-        starts = ([] if e1_opened else [("cut", partitions.get(k, jumps=not forced))])
-        starts.append(("grow", grow_start(last, hull)))
+        # (a voxelised ellipsoid fills under split_convexity of its hull, and its cut absorbed a segmentation error);
+        # cut as well where nothing is unexplained yet one superquadric misses by twice the misfit (it reaches past
+        # the hull: a bottle in the air, segmented, concavity 0.024, one part disagreeing by 0.18, IoU 0.71)
+        grown = grow_start(last, hull)
+        cut = not e1_opened or (grown is None and info["one_part_disagreement"] > CLEARLY_CONCAVE * opt.misfit)
+        starts = [("cut", partitions.get(k, jumps=not forced))] if cut else []
+        starts.append(("grow", grown))
         starts = [(how, np.array([moment_superquadric(hull.centres(p)) for p in start]) if how == "cut" else start)
                   for how, start in starts if start is not None]
         if not starts:
