@@ -1030,7 +1030,7 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
         # a convex hull opened by the misfit or the unexplained share: parts only where the hull is unexplained
         # (a voxelised ellipsoid fills under split_convexity of its hull, and its cut absorbed a segmentation error);
         # cut as well where nothing is unexplained yet one superquadric misses by twice the misfit (it reaches past
-        # the hull: a bottle in the air, segmented, concavity 0.024, one part disagreeing by 0.18, IoU 0.71)
+        # the hull: a bottle in the air, segmented, concavity 0.024, one part disagreeing by 0.14, IoU 0.71)
         grown = grow_start(last, hull)
         cut = not e1_opened or (grown is None and info["one_part_disagreement"] > CLEARLY_CONCAVE * opt.misfit)
         starts = [("cut", partitions.get(k, jumps=not forced))] if cut else []

@@ -276,6 +276,25 @@ def test_what_one_superquadric_leaves_unexplained_is_a_piece_not_slivers():
 
 
 @pytest.mark.slow
+@pytest.mark.slow
+def test_a_hull_one_superquadric_covers_but_overreaches_is_cut():
+    """A bottle in the air from five views, segmented, its poses off (multi-part suite seed 865, realistic): the
+    carved hull is convex to the gate (concavity 0.024), and one superquadric covers it, leaving nothing to grow
+    from, but reaches past it: its views disagree by 0.14 (through the cameras its refinement corrected; 0.18
+    through the given poses), over twice --parts-misfit. The hull is then cut as well (2 parts, union IoU
+    0.931, where one part had 0.712; measured)."""
+    from stages.sim import parts_suite as ps
+
+    cap = ps.parts_capture(865, "realistic", "bottle", 5, "air")
+    res = reconstruct_viewset(cap.views, ReconstructOptions(support_plane=cap.support_plane), masks=cap.masks)
+    info = res.parts_info
+    assert info["concavity"] < PartsOptions().concavity and info["one_part_disagreement"] > 0.12
+    assert len(res.parts) == 2 and info["tried"][1]["start"] == "cut"
+    lo = cap.scene.solid.mesh(24)[0].min(axis=0) - 0.02
+    hi = cap.scene.solid.mesh(24)[0].max(axis=0) + 0.02
+    assert union_iou(res.parts, cap.scene.solid, lo, hi) > 0.91
+
+
 def test_a_mugs_handle_is_found_where_the_hull_looks_convex():
     """Three views fill the corners beside a mug's handle: the carved hull is convex to the gate
     (concavity 0.004), and one superquadric missed the handle (union IoU 0.952, no grasp: the body is wider
