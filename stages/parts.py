@@ -704,6 +704,25 @@ def _unexplained(proj, crop):
 
 def _projection_and_crop(X, mask, camera, world_from_camera, k):
     """(the union's filled projection, the mask) inside the box around both, or None when it is empty."""
+    pc = _outlines_and_box(X, mask, camera, world_from_camera, k)
+    if pc is None:
+        return None
+    polys, (x0, y0, x1, y1) = pc
+    return fill_polygons([p - [x0, y0] for p in polys], x1 - x0, y1 - y0), mask[y0:y1, x0:x1]
+
+
+def _part_projections(X, mask, camera, world_from_camera, k):
+    """((K, h, w) each part's filled projection, the mask) inside the box around the mask and all the
+    parts' outlines, or None when it is empty: a union of any of the parts is the OR of theirs."""
+    pc = _outlines_and_box(X, mask, camera, world_from_camera, k)
+    if pc is None:
+        return None
+    polys, (x0, y0, x1, y1) = pc
+    return np.stack([fill_polygons([p - [x0, y0]], x1 - x0, y1 - y0) for p in polys]), mask[y0:y1, x0:x1]
+
+
+def _outlines_and_box(X, mask, camera, world_from_camera, k):
+    """(the parts' outline polygons, the pixel box (x0, y0, x1, y1) around them and the mask), or None."""
     polys = [outline_polygon(x, camera, world_from_camera, k) for x in np.atleast_2d(X)]
     rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
     pts = np.concatenate([p[np.isfinite(p).all(axis=1)] for p in polys] + [np.zeros((0, 2))])
@@ -714,14 +733,24 @@ def _projection_and_crop(X, mask, camera, world_from_camera, k):
         hi = np.maximum(hi, np.ceil(pts.max(axis=0)) + 1)
     x0, y0 = int(max(lo[0], 0)), int(max(lo[1], 0))
     x1, y1 = int(min(hi[0], camera.width - 1)) + 1, int(min(hi[1], camera.height - 1)) + 1
-    if x1 <= x0 or y1 <= y0:
-        return None
-    return fill_polygons([p - [x0, y0] for p in polys], x1 - x0, y1 - y0), mask[y0:y1, x0:x1]
+    return None if x1 <= x0 or y1 <= y0 else (polys, (x0, y0, x1, y1))
 
 
 def disagreement(X, masks, views):
     """Mean over views of 1 - IoU (the union's projection against the silhouette)."""
     return float(np.mean([1.0 - union_view_iou(X, m, v.camera, v.world_from_camera) for m, v in zip(masks, views)]))
+
+
+class SubsetDisagreement:
+    """``disagreement`` of any subset of the parts ``X`` (K, 11), each part projected once a view:
+    ``self(keep)`` for a list of part indices (the pruning asks it of every union less one part)."""
+
+    def __init__(self, X, masks, views, k=256):
+        self.views = [_part_projections(X, m, v.camera, v.world_from_camera, k) for m, v in zip(masks, views)]
+
+    def __call__(self, keep):
+        return float(np.mean([1.0 if pc is None else 1.0 - _iou(pc[0][keep].any(axis=0), pc[1])
+                              for pc in self.views]))
 
 
 def bic(residuals_px, n_params, scale_px=1.0):
@@ -774,13 +803,14 @@ def prune_parts(X, masks, views, tolerance):
     legs, 45 % of the union's volume, hidden behind the seat from above; with it the union IoU was 0.64,
     without it 0.94, the disagreement unchanged). Returns (parts, their disagreement)."""
     X = drop_unseen(X, views)
-    e = disagreement(X, masks, views)
+    subset = SubsetDisagreement(X, masks, views)
     keep = list(range(len(X)))
+    e = subset(keep)
     for j in np.argsort([sq.volume_of(x) for x in X]):
         if len(keep) == 1:
             break
         trial = [i for i in keep if i != j]
-        ej = disagreement(X[trial], masks, views)
+        ej = subset(trial)
         if ej - e < tolerance:
             keep, e = trial, ej
     return X[keep], e
@@ -851,9 +881,10 @@ def _over_cut(partitions, best, hull, masks, views, silhouettes, opt, refine_opt
     if len(X) > opt.max_parts:
         # by need, not by size (the largest had been kept: a stool from three views in the air, its seat cut in
         # three and a ghost, kept all four and lost two legs: IoU 0.54; by need 0.72)
-        while len(X) > opt.max_parts:
-            X = np.delete(X, int(np.argmin([disagreement(np.delete(X, j, 0), masks, views) for j in range(len(X))])),
-                          0)
+        subset, keep = SubsetDisagreement(X, masks, views), list(range(len(X)))
+        while len(keep) > opt.max_parts:
+            keep.remove(min(keep, key=lambda j: subset([i for i in keep if i != j])))
+        X = X[keep]
         ek, _, X, bk = _best_start([("over-cut, most needed", X)], len(pieces), masks, views, silhouettes, opt,
                                    refine_options, plane, None, tried, fields)
     return rule_step(best, (X, ek, bk), opt, None, 0, fewer_slack=0.25 * opt.gain_abs)[0]
