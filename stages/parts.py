@@ -940,7 +940,7 @@ def _polish(best, masks, views, silhouettes, opt, refine_options, plane, info, c
         ep = disagreement(Xp, masks, seen)
     kept = ep <= best[1] + 0.25 * opt.gain_abs
     info["polish"] = {"disagreement": ep, "kept": bool(kept), "cameras_corrected": cams is not None,
-                      "refine": rinfo}
+                      "parts_before": len(X), "parts": len(Xp), "refine": rinfo}
     if not kept:
         return X, None
     if cams is None:
@@ -1001,6 +1001,7 @@ def _convex_gate(one, masks, views, one_part_poses, opt, info):
                                                  zip(views, one_part_poses)]
     agree = np.array([iou_and_unexplained(one, m, v.camera, v.world_from_camera) for m, v in zip(masks, seen)])
     info["one_part_disagreement"] = e1 = float(np.mean(1.0 - agree[:, 0]))   # ``disagreement``'s count
+    info["one_part_views_disagreement"] = [float(1.0 - a) for a in agree[:, 0]]
     info["one_part_unexplained"] = lost = float(agree[:, 1].max())
     if e1 <= opt.misfit and lost <= opt.unexplained:
         info.update(chosen=1, reason=f"the carved hull is convex (concavity {info['concavity']:.3f} < "
@@ -1060,10 +1061,13 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
             break
         # a convex hull opened by the misfit or the unexplained share: parts only where the hull is unexplained
         # (a voxelised ellipsoid fills under split_convexity of its hull, and its cut absorbed a segmentation error);
-        # cut as well where nothing is unexplained yet one superquadric misses by twice the misfit (it reaches past
-        # the hull: a bottle in the air, segmented, concavity 0.024, one part disagreeing by 0.14, IoU 0.71)
+        # cut as well where nothing is unexplained yet one superquadric misses most views by twice the misfit (it
+        # reaches past the hull: a bottle in the air, segmented, concavity 0.024, one part's views disagreeing by
+        # 0.02-0.23, median 0.16, IoU 0.71; where one view is wrong the median stays low, and a cut had split an
+        # ellipsoid under one bad view, 0.91 -> 0.49)
         grown = grow_start(last, hull)
-        cut = not e1_opened or (grown is None and info["one_part_disagreement"] > CLEARLY_CONCAVE * opt.misfit)
+        cut = not e1_opened or (grown is None and np.median(info["one_part_views_disagreement"])
+                                > CLEARLY_CONCAVE * opt.misfit)
         starts = [("cut", partitions.get(k, jumps=not forced))] if cut else []
         starts.append(("grow", grown))
         starts = [(how, np.array([moment_superquadric(hull.centres(p)) for p in start]) if how == "cut" else start)

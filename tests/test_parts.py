@@ -293,6 +293,21 @@ def test_a_hull_one_superquadric_covers_but_overreaches_is_cut():
     lo = cap.scene.solid.mesh(24)[0].min(axis=0) - 0.02
     hi = cap.scene.solid.mesh(24)[0].max(axis=0) + 0.02
     assert union_iou(res.parts, cap.scene.solid, lo, hi) > 0.91
+    assert np.median(info["one_part_views_disagreement"]) > 2 * PartsOptions().misfit
+
+
+def test_a_convex_hull_with_one_wrong_view_is_not_cut():
+    """An ellipsoid with one view's silhouette spoilt (the confidence suite's "one bad view", seed 610): its one
+    superquadric disagrees with that view by 0.23 and with the others by 0.01 (mean 0.08, twice the misfit).
+    The cut of an overreaching hull asks the median view: it stays one part (IoU 0.91; cut by the mean, three
+    parts at 0.49)."""
+    from stages.sim.realistic_suite import accuracy_row, confidence_case
+
+    cap, masks = confidence_case("one bad view", 610)
+    r = reconstruct_viewset(cap.views, ReconstructOptions(), masks=masks)
+    views = r.parts_info["one_part_views_disagreement"]
+    assert max(views) > 0.2 and np.mean(views) > 2 * PartsOptions().misfit > np.median(views)
+    assert len(r.parts) == 1 and accuracy_row(r.parts, cap.scene.solid, 200_000)["iou"] > 0.89
 
 
 def test_a_mugs_handle_is_found_where_the_hull_looks_convex():
@@ -688,7 +703,8 @@ def test_a_hull_just_past_the_gate_needs_twice_the_margin(monkeypatch):
     just past the gate (concavity 0.053, under twice 0.04) and three parts met the views 0.0125 better than
     one: the cylinder was split in three (confidence 0.11) until the margin was doubled under twice the
     concavity. Since session 27's outline step of segment auto its hull is 0.035, under the gate; with the gate
-    at 0.03 it is just past it again: the doubled margin keeps one part, and without it three are kept."""
+    at 0.03 it is just past it again: the doubled margin keeps one part, and without it the rule takes three
+    (0.021 against 0.035), which the polished union's pruning has brought back to one since session 28."""
     from dataclasses import replace as dc_replace
 
     from stages import parts as parts_module
@@ -706,7 +722,7 @@ def test_a_hull_just_past_the_gate_needs_twice_the_margin(monkeypatch):
     assert len(rec.parts) == 1 and rec.quality["confidence"] > 0.8, info["tried"]   # 0.91 measured
     monkeypatch.setattr(parts_module, "NEAR_CONVEX_GAIN", 1.0)
     _, rec = reconstruct_scene(doc, "realistic", o)
-    assert len(rec.parts) > 1, rec.parts_info["tried"]                            # 3 parts, confidence 0.35
+    assert rec.parts_info["polish"]["parts_before"] == 3 and len(rec.parts) == 1, rec.parts_info["tried"]
 
 
 @pytest.mark.slow
@@ -727,4 +743,7 @@ def test_a_convex_hull_is_judged_through_the_cameras_its_one_part_corrected(monk
     monkeypatch.setattr(reconstruct_module, "choose_parts",
                         lambda *a, **k: original(*a, **{**k, "one_part_poses": None}))
     r = reconstruct_viewset(cap.views, ReconstructOptions(), masks=masks)
-    assert r.parts_info["one_part_disagreement"] > PartsOptions().misfit and len(r.parts) == 2
+    # through the given poses the gate opens and the rule takes two parts (the polished union's pruning has
+    # brought them back to one since session 28: its second part met the views no better)
+    assert r.parts_info["one_part_disagreement"] > PartsOptions().misfit
+    assert r.parts_info["polish"]["parts_before"] == 2
