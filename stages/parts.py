@@ -27,7 +27,8 @@ decides whether more parts are needed, and which:
    cut that freed several pieces at once (a stool's legs), the cuts go past ``max_parts`` by
    ``EXTRA_PIECES`` and that partition is refined and pruned as well (the over-cut).
    A part the silhouettes do not need (removing it changes their disagreement by under a
-   quarter of ``gain_abs``) is pruned, from every candidate and from the polished union.
+   quarter of ``gain_abs``) is pruned, from every candidate and from the polished union, down to
+   two parts at most (one part is the one-part refinement's answer).
 4. **Model selection.** A candidate with K parts replaces the one with fewer only
    when the silhouettes agree with it clearly better: the mean over views of the
    disagreement ``1 - IoU`` (the union's projection against the silhouette) must
@@ -795,19 +796,22 @@ def drop_unseen(X, views):
     return X[seen] if seen.any() else X
 
 
-def prune_parts(X, masks, views, tolerance):
+def prune_parts(X, masks, views, tolerance, least=2):
     """Drop parts the silhouettes do not need: a part no view sees (``seen_parts``), and then, smallest
     first, any part whose removal changes the disagreement by less than ``tolerance``: a ghost of the
     visual hull that the refinement shrank, one hidden inside another, or one that every view sees only
     against other parts (an upside-down stool on a table, five views: a block on the seat between the
     legs, 45 % of the union's volume, hidden behind the seat from above; with it the union IoU was 0.64,
-    without it 0.94, the disagreement unchanged). Returns (parts, their disagreement)."""
+    without it 0.94, the disagreement unchanged). Never below ``least`` parts by the disagreement: one part
+    is the one-part refinement's answer (a stool's union pruned to one part had won over it as fewer parts
+    agreeing better, and the answer, one part, was then the one-part refinement's, at IoU 0.08). Returns
+    (parts, their disagreement)."""
     X = drop_unseen(X, views)
     subset = SubsetDisagreement(X, masks, views)
     keep = list(range(len(X)))
     e = subset(keep)
     for j in np.argsort([sq.volume_of(x) for x in X]):
-        if len(keep) == 1:
+        if len(keep) <= least:
             break
         trial = [i for i in keep if i != j]
         ej = subset(trial)

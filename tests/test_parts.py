@@ -208,6 +208,9 @@ def test_a_large_part_every_view_sees_only_against_the_others_is_pruned():
     hi = cap.scene.solid.mesh(24)[0].max(axis=0) + 0.02
     assert union_iou(STOOL_887_FOUND, cap.scene.solid, lo, hi) < 0.66
     assert union_iou(kept, cap.scene.solid, lo, hi) > 0.92
+    # never below two parts: a tolerance that every part meets leaves the two largest
+    kept, _ = prune_parts(STOOL_887_FOUND, cap.masks, cap.views.views, 1.0)
+    assert np.array_equal(kept, STOOL_887_FOUND[:2])
 
 
 @pytest.mark.slow
@@ -703,8 +706,7 @@ def test_a_hull_just_past_the_gate_needs_twice_the_margin(monkeypatch):
     just past the gate (concavity 0.053, under twice 0.04) and three parts met the views 0.0125 better than
     one: the cylinder was split in three (confidence 0.11) until the margin was doubled under twice the
     concavity. Since session 27's outline step of segment auto its hull is 0.035, under the gate; with the gate
-    at 0.03 it is just past it again: the doubled margin keeps one part, and without it the rule takes three
-    (0.021 against 0.035), which the polished union's pruning has brought back to one since session 28."""
+    at 0.03 it is just past it again: the doubled margin keeps one part, and without it several are kept."""
     from dataclasses import replace as dc_replace
 
     from stages import parts as parts_module
@@ -722,7 +724,7 @@ def test_a_hull_just_past_the_gate_needs_twice_the_margin(monkeypatch):
     assert len(rec.parts) == 1 and rec.quality["confidence"] > 0.8, info["tried"]   # 0.91 measured
     monkeypatch.setattr(parts_module, "NEAR_CONVEX_GAIN", 1.0)
     _, rec = reconstruct_scene(doc, "realistic", o)
-    assert rec.parts_info["polish"]["parts_before"] == 3 and len(rec.parts) == 1, rec.parts_info["tried"]
+    assert len(rec.parts) > 1, rec.parts_info["tried"]
 
 
 @pytest.mark.slow
@@ -743,7 +745,4 @@ def test_a_convex_hull_is_judged_through_the_cameras_its_one_part_corrected(monk
     monkeypatch.setattr(reconstruct_module, "choose_parts",
                         lambda *a, **k: original(*a, **{**k, "one_part_poses": None}))
     r = reconstruct_viewset(cap.views, ReconstructOptions(), masks=masks)
-    # through the given poses the gate opens and the rule takes two parts (the polished union's pruning has
-    # brought them back to one since session 28: its second part met the views no better)
-    assert r.parts_info["one_part_disagreement"] > PartsOptions().misfit
-    assert r.parts_info["polish"]["parts_before"] == 2
+    assert r.parts_info["one_part_disagreement"] > PartsOptions().misfit and len(r.parts) == 2
