@@ -44,7 +44,8 @@ and 550-597 with that method again and fitted the several-part confidence on the
 :data:`SIXTH_HELD_OUT_SEEDS` those of session 25's final method: spent (session 26 fitted the confidence on
 them too); :data:`SEVENTH_HELD_OUT_SEEDS` those of session 26's final method: spent (session 27 looked at its
 grasp misses and segmentations); :data:`EIGHTH_HELD_OUT_SEEDS` those of session 27's final method: spent
-(session 28 looked at its stools and at a bottle and tuned the pruning on them).
+(session 28 looked at its stools and at a bottle and tuned the pruning on them); :data:`NINTH_HELD_OUT_SEEDS`
+those of a session 28 method whose pruning could leave one part (stopped after 155 rows, stool 967 looked at): spent.
 """
 
 from __future__ import annotations
@@ -65,7 +66,7 @@ PLACEMENTS = ("table", "air")
 CONDITIONS = ("ideal", "realistic")
 VIEW_COUNTS = (3, 5)
 TUNING_SEEDS = tuple(range(0, 16))
-HELD_OUT_SEEDS = tuple(range(950, 998))
+HELD_OUT_SEEDS = tuple(range(1050, 1098))
 FIRST_HELD_OUT_SEEDS = tuple(range(300, 348))
 SECOND_HELD_OUT_SEEDS = tuple(range(350, 398))
 THIRD_HELD_OUT_SEEDS = tuple(range(450, 498))
@@ -74,6 +75,7 @@ FIFTH_HELD_OUT_SEEDS = tuple(range(550, 598))
 SIXTH_HELD_OUT_SEEDS = tuple(range(650, 698))
 SEVENTH_HELD_OUT_SEEDS = tuple(range(750, 798))
 EIGHTH_HELD_OUT_SEEDS = tuple(range(850, 898))
+NINTH_HELD_OUT_SEEDS = tuple(range(950, 998))
 SIZE_RANGE_M = (0.08, 0.30)          # the object's largest dimension
 TABLE_PLANE = (0.0, 0.0, 1.0, 0.0)   # the table z = 0, object above it
 SEED_BASE = 70_000                   # this suite's random streams, apart from the realistic suite's
