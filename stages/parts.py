@@ -27,8 +27,8 @@ decides whether more parts are needed, and which:
    cut that freed several pieces at once (a stool's legs), the cuts go past ``max_parts`` by
    ``EXTRA_PIECES`` and that partition is refined and pruned as well (the over-cut).
    A part the silhouettes do not need (removing it changes their disagreement by under a
-   quarter of ``gain_abs``) is pruned, from every candidate and from the polished union, down to
-   two parts at most (one part is the one-part refinement's answer).
+   quarter of ``gain_abs``) is pruned, from every candidate and from the polished union, never
+   to fewer than two parts (one part is the one-part refinement's answer).
 4. **Model selection.** A candidate with K parts replaces the one with fewer only
    when the silhouettes agree with it clearly better: the mean over views of the
    disagreement ``1 - IoU`` (the union's projection against the silhouette) must
@@ -1064,11 +1064,9 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
             # by as many parts agreeing a few thousandths better (the tuning scenes), which the polish does too
             break
         # a convex hull opened by the misfit or the unexplained share: parts only where the hull is unexplained
-        # (a voxelised ellipsoid fills under split_convexity of its hull, and its cut absorbed a segmentation error);
-        # cut as well where nothing is unexplained yet one superquadric misses most views by twice the misfit (it
-        # reaches past the hull: a bottle in the air, segmented, concavity 0.024, one part's views disagreeing by
-        # 0.02-0.23, median 0.16, IoU 0.71; where one view is wrong the median stays low, and a cut had split an
-        # ellipsoid under one bad view, 0.91 -> 0.49)
+        # (a voxelised ellipsoid fills under split_convexity of its hull, and its cut absorbed a segmentation error),
+        # and cut where nothing is unexplained yet it misses the median view by twice the misfit (a bottle: views
+        # 0.02-0.23, IoU 0.71; the median, as one spoilt view had cut an ellipsoid with the mean, 0.91 -> 0.49)
         grown = grow_start(last, hull)
         cut = not e1_opened or (grown is None and np.median(info["one_part_views_disagreement"])
                                 > CLEARLY_CONCAVE * opt.misfit)
