@@ -206,8 +206,8 @@ def test_a_large_part_every_view_sees_only_against_the_others_is_pruned():
         assert disagreement(np.delete(kept, j, 0), cap.masks, cap.views.views) - ek > 0.04
     lo = cap.scene.solid.mesh(24)[0].min(axis=0) - 0.02
     hi = cap.scene.solid.mesh(24)[0].max(axis=0) + 0.02
-    assert union_iou(STOOL_887_FOUND, cap.scene.solid, lo, hi) < 0.66
-    assert union_iou(kept, cap.scene.solid, lo, hi) > 0.92
+    assert union_iou(STOOL_887_FOUND, cap.scene.solid, lo, hi) < 0.65   # 0.639
+    assert union_iou(kept, cap.scene.solid, lo, hi) > 0.93   # 0.936 measured
     # never below two parts: a tolerance that every part meets leaves the two largest
     kept, _ = prune_parts(STOOL_887_FOUND, cap.masks, cap.views.views, 1.0)
     assert np.array_equal(kept, STOOL_887_FOUND[:2])
@@ -285,7 +285,7 @@ def test_a_hull_one_superquadric_covers_but_overreaches_is_cut():
     carved hull is convex to the gate (concavity 0.024), and one superquadric covers it, leaving nothing to grow
     from, but reaches past it: its views disagree by 0.14 (through the cameras its refinement corrected; 0.18
     through the given poses), over twice --parts-misfit. The hull is then cut as well (2 parts, union IoU
-    0.931, where one part had 0.712; measured)."""
+    0.933, where one part had 0.712; measured)."""
     from stages.sim import parts_suite as ps
 
     cap = ps.parts_capture(865, "realistic", "bottle", 5, "air")
@@ -295,7 +295,7 @@ def test_a_hull_one_superquadric_covers_but_overreaches_is_cut():
     assert len(res.parts) == 2 and info["tried"][1]["start"] == "cut"
     lo = cap.scene.solid.mesh(24)[0].min(axis=0) - 0.02
     hi = cap.scene.solid.mesh(24)[0].max(axis=0) + 0.02
-    assert union_iou(res.parts, cap.scene.solid, lo, hi) > 0.91
+    assert union_iou(res.parts, cap.scene.solid, lo, hi) > 0.925   # 0.933 measured
     assert np.median(info["one_part_views_disagreement"]) > 2 * PartsOptions().misfit
 
 
@@ -310,7 +310,7 @@ def test_a_convex_hull_with_one_wrong_view_is_not_cut():
     r = reconstruct_viewset(cap.views, ReconstructOptions(), masks=masks)
     views = r.parts_info["one_part_views_disagreement"]
     assert max(views) > 0.2 and np.mean(views) > 2 * PartsOptions().misfit > np.median(views)
-    assert len(r.parts) == 1 and accuracy_row(r.parts, cap.scene.solid, 200_000)["iou"] > 0.89
+    assert len(r.parts) == 1 and accuracy_row(r.parts, cap.scene.solid, 200_000)["iou"] > 0.905   # 0.914
 
 
 def test_a_mugs_handle_is_found_where_the_hull_looks_convex():
