@@ -530,8 +530,7 @@ def main():
                     "(300-347), second-held-out (350-397), fourth-held-out (500-547; these three since looked at), "
                     "third-held-out (450-497), fifth-held-out (550-597), sixth-held-out (650-697), "
                     "seventh-held-out (750-797), eighth-held-out (850-897), ninth-held-out (950-997; these six spent), "
-                    "or a list such as 450-453,460 "
-                    "(bench/parts_seeds.md)")
+                    "or a list such as 450-453,460 (bench/parts_seeds.md)")
     ap.add_argument("--limit", type=int, default=None, help="only the first N seeds of the set")
     ap.add_argument("--conditions", type=parse_conditions, default=parse_conditions("all"),
                     help="comma-separated: any of ideal, realistic, 3, 5, table, air (an axis left out: all of it)")
