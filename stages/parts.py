@@ -60,6 +60,7 @@ from stages.errors import ShapesilError
 from stages.fit import local_rotation
 from stages.geometry import superquadric as sq
 from stages.geometry.outline import in_front
+from stages.geometry.poses import apply, invert
 from stages.geometry.rasterize import fill_polygons
 from stages.geometry.silhouette_field import OutsideField
 from stages.refine import (Projector, corrected_pose, correction_record, directions, nearest_directions,
@@ -290,9 +291,35 @@ def _components(idx, shape, min_voxels):
     return [c for c in out if len(c) >= min_voxels]
 
 
-def _best_cut(idx, shape, min_voxels):
+class _FillCache:
+    """``_filled_fraction`` of pieces met again (the cuts' quantiles often fall on one layer of voxels, and a
+    piece left uncut is measured again at every later cut), keyed by its voxels."""
+
+    def __init__(self):
+        self._got = {}
+
+    def __call__(self, idx):
+        key = (idx.shape, idx.tobytes())
+        if key not in self._got:
+            self._got[key] = _filled_fraction(idx)
+        return self._got[key]
+
+
+def _unfilled_below(pieces, bound, fill):
+    """sum over ``pieces`` of |piece| (1 / fill - 1), or None once the running sum reaches ``bound`` (every term
+    is >= 0, so the rest could only add: the sum's order, and so its value, is the full sum's)."""
+    missing = 0
+    for p in pieces:
+        if bound is not None and missing >= bound:
+            return None
+        missing += len(p) * (1.0 / fill(p) - 1.0)
+    return None if bound is not None and missing >= bound else missing
+
+
+def _best_cut(idx, shape, min_voxels, fill=None):
     """The plane cut of a piece (across a principal axis) that leaves the least of its
-    two sides' convex hulls unfilled; returns the pieces it makes, or None."""
+    two sides' convex hulls unfilled; returns the pieces it makes, or None. ``fill``: a ``_FillCache``."""
+    fill = fill or _FillCache()
     c = idx.mean(axis=0)
     _, vecs = np.linalg.eigh(np.cov((idx - c).T))
     # eigh's signs and last bits are arbitrary (they differed between machines' SIMD paths): each
@@ -309,8 +336,8 @@ def _best_cut(idx, shape, min_voxels):
             if min(len(a) for a in sides) < min_voxels:
                 continue
             pieces = [p for side in sides for p in _components(side, shape, min_voxels)]
-            missing = sum(len(p) * (1.0 / _filled_fraction(p) - 1.0) for p in pieces)
-            if best is None or missing < best[0]:
+            missing = _unfilled_below(pieces, None if best is None else best[0], fill)
+            if missing is not None:
                 best = (missing, pieces)
     return None if best is None else best[1]
 
@@ -327,14 +354,15 @@ def iter_hull_pieces(hull, max_parts, split_convexity):
     pieces.sort(key=len, reverse=True)
     if len(pieces) <= max_parts:
         yield len(pieces), list(pieces)
+    measure = _FillCache()
     while len(pieces) < max_parts:
-        fill = [_filled_fraction(p) for p in pieces]
+        fill = [measure(p) for p in pieces]
         order = sorted(range(len(pieces)), key=lambda i: -len(pieces[i]) * (1 / fill[i] - 1))
         cut = None
         for i in order:
             if fill[i] >= split_convexity:
                 continue
-            cut = _best_cut(pieces[i], shape, min_voxels)
+            cut = _best_cut(pieces[i], shape, min_voxels, measure)
             if cut and len(cut) > 1:
                 pieces = pieces[:i] + pieces[i + 1:] + cut
                 break
