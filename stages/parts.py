@@ -871,6 +871,75 @@ def grow_start(X_prev, hull):
     return np.vstack([X_prev, extra[None]])
 
 
+def unexplained_pixels(X, mask, camera, world_from_camera, k=256):
+    """(the silhouette's pixels the union ``X`` (K, 11) leaves unexplained, opened as ``unexplained_share``
+    opens them (h, w) bool, its box (x0, y0, x1, y1)), or None when the mask and the outlines are empty."""
+    pc = _outlines_and_box(X, mask, camera, world_from_camera, k)
+    if pc is None:
+        return None
+    polys, (x0, y0, x1, y1) = pc
+    proj, crop = fill_polygons([p - [x0, y0] for p in polys], x1 - x0, y1 - y0), mask[y0:y1, x0:x1]
+    r = max(1, int(round(OPENING * math.sqrt(max(np.count_nonzero(crop), 1)))))
+    left = cv2.morphologyEx((crop & ~proj).astype(np.uint8), cv2.MORPH_OPEN,
+                            cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+    return left.astype(bool), (x0, y0, x1, y1)
+
+
+# a hull voxel outside the parts is where a missing part lies when it projects onto what they leave unexplained in
+# at least this many views (one view's unexplained pixels back-project along its rays, through the whole hull)
+SEEN_GROW_VIEWS = 2
+
+
+def seen_grow_start(X_prev, hull, masks, views):
+    """ISCO's step through the silhouettes: the parts ``X_prev`` and one more, the second-moment superquadric of
+    the largest piece of the hull voxels outside them that project onto silhouette pixels they leave
+    unexplained in SEEN_GROW_VIEWS views or more; None when there is none. (``grow_start`` takes the largest
+    piece of the hull they leave unexplained, which under a stool's seat seen from above is the seat's
+    "shadow", the space no view sees into, and not the leg that three of five views show against the
+    background.)"""
+    idx = np.argwhere(hull.occupied)
+    C = hull.centres(idx)
+    count = np.zeros(len(idx), int)
+    for m, v in zip(masks, views):
+        got = unexplained_pixels(X_prev, m, v.camera, v.world_from_camera)
+        if got is None:
+            continue
+        left, (x0, y0, x1, y1) = got
+        front = (C - v.world_from_camera[:3, 3]) @ v.world_from_camera[:3, 2] > 1e-9
+        uv = np.full((len(C), 2), -1)
+        uv[front] = np.rint(v.camera.project(apply(invert(v.world_from_camera), C[front]))).astype(int) - [x0, y0]
+        ok = front & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < x1 - x0) & (uv[:, 1] < y1 - y0)
+        count[ok] += left[uv[ok, 1], uv[ok, 0]]
+    sel = (count >= SEEN_GROW_VIEWS) & ~sq.union_contains(X_prev, C)
+    pieces = _components(idx[sel], hull.occupied.shape, 8)
+    if not pieces:
+        return None
+    return np.vstack([X_prev, moment_superquadric(hull.centres(max(pieces, key=len)))[None]])
+
+
+def _seen_grow(best, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields):
+    """After the search: while the best still misses the views by ``opt.gain_abs``, one part more where they
+    show what it leaves unexplained (``seen_grow_start``; past ``--max-parts`` the part the silhouettes miss
+    least dropped), refined as a union and weighed by the rule against the best, at most twice. A stool in
+    the air, five views, exact silhouettes: the search's best had lost a leg, disagreeing by 0.045, union IoU
+    0.65; with the leg grown 0.007 and 0.93. Returns the best."""
+    for _ in range(2):
+        X0 = seen_grow_start(best[0], hull, masks, views) if best[1] >= opt.gain_abs else None
+        if X0 is None:
+            return best
+        if len(X0) > opt.max_parts:
+            subset, keep = SubsetDisagreement(X0[:-1], masks, views), list(range(len(X0) - 1))
+            keep.remove(min(keep, key=lambda j: subset([i for i in keep if i != j])))
+            X0 = np.vstack([X0[keep], X0[-1:]])
+        ek, _, X, bk = _best_start([("seen grow", X0)], len(X0), masks, views, silhouettes, opt, refine_options,
+                                   plane, None, tried, fields)
+        new = rule_step(best, (X, ek, bk), opt, None, 0, fewer_slack=0.25 * opt.gain_abs)[0]
+        if new is best:
+            return best
+        best = new
+    return best
+
+
 def _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, prune, fields=None):
     """Refine a start of K parts as a union; returns (parts, disagreement, BIC, refine info)."""
     X, rinfo = refine_union(X0, silhouettes, opt, refine_options, plane, fields=fields)
@@ -1111,6 +1180,8 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
         best, misses = rule_step(best, (X, ek, bk), opt, forced, misses, fewer_slack=0.25 * opt.gain_abs)
     if partitions.jumped and best[1] >= opt.gain_abs:
         best = _over_cut(partitions, best, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields)
+    if not forced:
+        best = _seen_grow(best, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields)
     if forced and len(best[0]) != forced:
         raise ShapesilError(f"--parts {forced}: found no start of {forced} parts in the visual hull "
                             f"(tried up to {max((t['parts'] for t in tried), default=1)})")
