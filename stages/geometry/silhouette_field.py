@@ -50,6 +50,7 @@ class OutsideField:
         self.D = np.maximum(D - 0.5, 0.0).astype(float) if inside.any() else np.zeros_like(D, float)
         self.origin = lo
         self.gy, self.gx = np.gradient(self.D)   # pixels per cell = pixels per pixel
+        self._stack = np.stack([self.D, self.gx, self.gy], axis=-1)   # sampled at once (one set of weights)
 
     def __call__(self, q):
         """(distance (N,) pixels, gradient (N, 2) pixels per normalized unit) at (N, 2) normalized
@@ -62,8 +63,8 @@ class OutsideField:
         ny, nx = self.D.shape
         cc = np.column_stack([np.clip(c[:, 0], 0, nx - 1), np.clip(c[:, 1], 0, ny - 1)])
         beyond = c - cc
-        d = sample_bilinear(self.D, cc)
-        g = np.column_stack([sample_bilinear(self.gx, cc), sample_bilinear(self.gy, cc)])
+        both = sample_bilinear(self._stack, cc)
+        d, g = both[:, 0], both[:, 1:]
         out = np.linalg.norm(beyond, axis=1)
         far = out > 0
         d[far] += out[far]
@@ -75,11 +76,13 @@ class OutsideField:
 
 def sample_bilinear(field, xy):
     """Bilinear samples (N,) of a grid ``field`` (H, W) at (N, 2) points (x, y) in cell units (cell centres
-    at integers), each within [0, W - 1] x [0, H - 1]."""
-    h, w = field.shape
+    at integers), each within [0, W - 1] x [0, H - 1]; (N, C) of a stack of C grids (H, W, C)."""
+    h, w = field.shape[:2]
     x0 = np.clip(np.floor(xy[:, 0]).astype(int), 0, max(w - 2, 0))
     y0 = np.clip(np.floor(xy[:, 1]).astype(int), 0, max(h - 2, 0))
     x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
     fx, fy = xy[:, 0] - x0, xy[:, 1] - y0
+    if field.ndim == 3:
+        fx, fy = fx[:, None], fy[:, None]
     return (field[y0, x0] * (1 - fx) * (1 - fy) + field[y0, x1] * fx * (1 - fy)
             + field[y1, x0] * (1 - fx) * fy + field[y1, x1] * fx * fy)
