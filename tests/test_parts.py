@@ -213,6 +213,40 @@ def test_a_large_part_every_view_sees_only_against_the_others_is_pruned():
     assert np.array_equal(kept, STOOL_887_FOUND[:2])
 
 
+# the search's best on a stool in the air from five views, exact silhouettes (held-out seed 1095, spent since):
+# the seat cut in four and a leg lost (disagreement 0.046)
+STOOL_1095_SEARCHED = np.array([
+    [0.0041, 0.0416, 0.0558, 0.0171, 0.0374, -2.6275, 1.856, 2.9739, 0.6366, -0.0413, 0.1341],
+    [0.014, 0.061, 0.0075, 0.3848, 1.0599, -1.691, 0.7566, -2.8389, 0.613, -0.0045, 0.141],
+    [0.0114, 0.0571, 0.0215, 0.6348, 0.8692, -1.1061, 1.6628, -2.8605, 0.6112, -0.0015, 0.1424],
+    [0.0152, 0.0267, 0.0072, 0.5345, 0.0539, -1.5306, 0.5573, -2.6241, 0.6319, 0.0199, 0.1486],
+    [0.0043, 0.0448, 0.0028, 0.1388, 0.0339, -1.4102, 1.8346, 1.7615, 0.6492, -0.0536, 0.0564],
+    [0.0047, 0.0044, 0.0509, 0.0128, 1.3116, -2.073, 0.3258, 2.6487, 0.6748, 0.017, 0.0878]])
+
+
+def test_a_lost_leg_is_grown_where_the_views_show_it():
+    """The stool's search lost a leg that three of the five views show against the background. The largest
+    piece of the hull outside the parts is the seat's shadow (no view sees under it): grow_start's part lies
+    outside the stool. The hull voxels that project onto what the parts leave unexplained in two views or more
+    are the leg's: seen_grow_start's part is a thin rod inside it."""
+    from stages.parts import disagreement, grow_start, seen_grow_start, visual_hull
+    from stages.sim import parts_suite as ps
+
+    cap = ps.parts_capture(1095, "ideal", "stool", 5, "air")
+    views = cap.views.views
+    assert disagreement(STOOL_1095_SEARCHED, cap.masks, views) > 0.04
+    hull = visual_hull(cap.masks, views, cap.scene.solid.mesh(24)[0], 48)
+    seen = seen_grow_start(STOOL_1095_SEARCHED, hull, cap.masks, views)
+    grown = grow_start(STOOL_1095_SEARCHED, hull)
+    assert np.array_equal(seen[:6], STOOL_1095_SEARCHED) and len(seen) == 7
+    assert cap.scene.solid.contains(seen[6:, 8:11])[0] and not cap.scene.solid.contains(grown[6:, 8:11])[0]
+    assert seen[6, 2] > 5 * max(seen[6, 0], seen[6, 1])   # a rod: 0.046 long, 0.004 across
+    # nothing to grow from the true parts, which every view agrees with (0.003)
+    with np.errstate(all="ignore"):
+        truth = np.array([p.equivalent_superquadric() for p in cap.scene.solid.parts()])
+        assert seen_grow_start(truth, hull, cap.masks, views) is None
+
+
 @pytest.mark.slow
 def test_several_parts_without_camera_corrections():
     """With the poses taken as exact (no camera prior), the union's polish corrects no camera, writes no
