@@ -940,6 +940,16 @@ def _seen_grow(best, hull, masks, views, silhouettes, opt, refine_options, plane
     return best
 
 
+def _after_search(best, partitions, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields,
+                  camera_sigma):
+    """Auto, after the search over K: the over-cut where a cut jumped (``_over_cut``), then parts grown where the
+    views show them (``_seen_grow``). Returns the best."""
+    if partitions.jumped and best[1] >= opt.gain_abs:
+        best = _over_cut(partitions, best, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields,
+                         camera_sigma)
+    return _seen_grow(best, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields)
+
+
 def _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, prune, fields=None):
     """Refine a start of K parts as a union; returns (parts, disagreement, BIC, refine info)."""
     X, rinfo = refine_union(X0, silhouettes, opt, refine_options, plane, fields=fields)
@@ -968,11 +978,13 @@ def _best_start(starts, k, masks, views, silhouettes, opt, refine_options, plane
 EXTRA_PIECES = 3
 
 
-def _over_cut(partitions, best, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields):
+def _over_cut(partitions, best, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields,
+              camera_sigma=None):
     """After a jumping cut: the deepest partition (more pieces than ``--max-parts``) refined as a union
     and pruned (if the pruning left more than ``--max-parts``, the parts the silhouettes miss least dropped
-    one at a time down to it, and those refined again), then weighed by the rule against ``best``. Returns the
-    best."""
+    one at a time down to it, and those refined again), then weighed by the rule against ``best``, and where it
+    wins with more parts, weighed again with both polished (``_polished_disagreement``; ``camera_sigma`` as
+    ``_polish``'s). Returns the best."""
     pieces = partitions.deepest()
     if pieces is None:
         return best
@@ -988,7 +1000,30 @@ def _over_cut(partitions, best, hull, masks, views, silhouettes, opt, refine_opt
         X = X[keep]
         ek, _, X, bk = _best_start([("over-cut, most needed", X)], len(pieces), masks, views, silhouettes, opt,
                                    refine_options, plane, None, tried, fields)
-    return rule_step(best, (X, ek, bk), opt, None, 0, fewer_slack=0.25 * opt.gain_abs)[0]
+    new = rule_step(best, (X, ek, bk), opt, None, 0, fewer_slack=0.25 * opt.gain_abs)[0]
+    if new is best or len(new[0]) <= len(best[0]):
+        return new
+    # more parts from the over-cut: weighed again as each would be answered, polished with the cameras corrected.
+    # Its parts absorb what the cameras' pose error leaves (a T handle from three views, segmented: 0.033 -> 0.020
+    # through the given poses, six parts for two, IoU 0.70; polished both, 0.019 against 0.020: three parts, 0.75)
+    e_best, e_new = (_polished_disagreement(c[0], masks, views, silhouettes, opt, refine_options, plane, camera_sigma,
+                                            fields) for c in (best, new))
+    tried.append({"start": "over-cut, polished", "pieces": len(pieces), "parts": len(new[0]), "disagreement": e_new,
+                  "bic": None, "against": e_best})
+    return new if e_new <= e_best * (1 - opt.gain) and e_best - e_new >= opt.gain_abs else best
+
+
+def _polished_disagreement(X, masks, views, silhouettes, opt, refine_options, plane, camera_sigma, fields):
+    """The disagreement of the parts ``X`` once polished as ``_polish`` polishes the chosen (restarted solves, every
+    camera corrected under ``camera_sigma``), pruned, through the corrected cameras (1, the most, if it failed)."""
+    Xp, rinfo = refine_union(X, silhouettes, opt, refine_options, plane, opt.polish_evals, opt.restart_evals,
+                             camera_sigma, fields)
+    cams = rinfo.get("cameras")
+    if not np.all(np.isfinite(Xp)):
+        return 1.0
+    seen = views if cams is None else [replace(v, world_from_camera=corrected_pose(v.camera_from_world, c[:3], c[3:]))
+                                       for v, c in zip(views, cams)]
+    return prune_parts(Xp, masks, seen, 0.25 * opt.gain_abs)[1]
 
 
 def rule_step(best, cand, opt, forced, misses, fewer_slack=0.0):
@@ -1178,10 +1213,9 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
         last = X
         # pruned back to fewer parts: as well within a quarter of the absolute margin (the pruning's tolerance)
         best, misses = rule_step(best, (X, ek, bk), opt, forced, misses, fewer_slack=0.25 * opt.gain_abs)
-    if partitions.jumped and best[1] >= opt.gain_abs:
-        best = _over_cut(partitions, best, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields)
     if not forced:
-        best = _seen_grow(best, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields)
+        best = _after_search(best, partitions, hull, masks, views, silhouettes, opt, refine_options, plane, tried,
+                             fields, camera_sigma)
     if forced and len(best[0]) != forced:
         raise ShapesilError(f"--parts {forced}: found no start of {forced} parts in the visual hull "
                             f"(tried up to {max((t['parts'] for t in tried), default=1)})")

@@ -713,7 +713,9 @@ def test_a_stool_seen_from_three_views_is_cut_past_max_parts_then_pruned(monkeyp
     the seat frees the legs with ghosts between them, some pieces holding two legs and a ghost, which the cuts
     up to --max-parts never separate; the over-cut goes three pieces further, refines and prunes that partition,
     and finds the stool (measured: union IoU 0.802, five or six parts; without it 0.66, four parts: 0.47 while
-    only parts under a tenth of the union were pruned)."""
+    only parts under a tenth of the union were pruned). Without it the parts grown where the views show what the
+    search's best leaves unexplained (``seen_grow_start``) find the stool too (0.903, five parts); without both,
+    0.661."""
     from stages import parts as parts_module
     from stages.sim import parts_suite as ps
 
@@ -730,8 +732,33 @@ def test_a_stool_seen_from_three_views_is_cut_past_max_parts_then_pruned(monkeyp
     assert "over-cut" in tried and 2 <= len(res.parts) <= PartsOptions().max_parts
     assert union(res) > 0.78
     monkeypatch.setattr(parts_module, "EXTRA_PIECES", 0)
+    grown = reconstruct_viewset(cap.views, ReconstructOptions(), masks=cap.masks)
+    tried = [t.get("start") for t in grown.parts_info["tried"]]
+    assert "over-cut" not in tried and "seen grow" in tried and union(grown) > 0.89
+    monkeypatch.setattr(parts_module, "seen_grow_start", lambda *args: None)
     before = reconstruct_viewset(cap.views, ReconstructOptions(), masks=cap.masks)
     assert "over-cut" not in [t.get("start") for t in before.parts_info["tried"]] and union(before) < 0.7
+
+
+@pytest.mark.slow
+def test_an_over_cut_that_only_absorbs_pose_error_is_not_kept():
+    """An L bracket in the air from three views, segmented, poses off (the suite's seed 892, spent): through the
+    given poses the over-cut's six parts met the views by the rule's margins better than the search's best, and
+    were kept (union IoU 0.68). Weighed again with both polished and the cameras corrected, as each would be
+    answered, they no longer are: three parts, IoU 0.86 measured."""
+    from stages.sim import parts_suite as ps
+
+    cap = ps.parts_capture(892, "realistic", "L bracket", 3, "air")
+    opt = PartsOptions()
+    res = reconstruct_viewset(cap.views, ReconstructOptions(), masks=cap.masks)
+    tried = res.parts_info["tried"]
+    over = [t for t in tried if t.get("start") == "over-cut, polished"]
+    assert len(over) == 1 and over[0]["parts"] > 3
+    assert not (over[0]["disagreement"] <= over[0]["against"] * (1 - opt.gain)
+                and over[0]["against"] - over[0]["disagreement"] >= opt.gain_abs)
+    lo = cap.scene.solid.mesh(24)[0].min(axis=0) - 0.02
+    hi = cap.scene.solid.mesh(24)[0].max(axis=0) + 0.02
+    assert len(res.parts) <= 3 and union_iou(res.parts, cap.scene.solid, lo, hi) > 0.84
 
 
 @pytest.mark.slow
