@@ -90,7 +90,7 @@ WARN_BELOW = 0.5
 # down by M_MARGIN: just above the largest logit given to a row whose union IoU is under 0.85, by this fit or by
 # the fit without that row's seed set, so that a union is "more likely than not" only where no simulated union
 # that wrong was.
-M0, M_ONE, M_FEW, M_SPREAD, M_PARTS, M_RECALL, M_MARGIN = -9.6849, 0.029, -1.492, -1.6279, -0.6408, -2.0309, 3.36
+M0, M_ONE, M_FEW, M_SPREAD, M_PARTS, M_RECALL, M_MARGIN = -8.2564, 0.1053, -1.448, -1.4704, -0.6123, -1.7188, 4.14
 IOU_SHIFT_MARGIN = 0.105   # a shift of 0.105 half-sizes along one axis leaves IoU 0.9
 CENTRE_K = 0.5             # the position error per axis over the cameras' RMS pose sigma (see position_spread)
 NARROW_BELOW = 0.2          # view coverage below which the depth is not observable (views within ~30 deg)

@@ -315,7 +315,7 @@ def test_the_several_part_fit_recovers_a_known_calibration():
     assert not np.any((z - c[6] >= 0) & wrong) and np.any((z - c[6] >= 0) & ~wrong)
 
 
-CONFIDENT_UNIONS = 430   # of the 1254 kept rows, 436 reach 0.5 (99.5 % of them at IoU 0.9 or more)
+CONFIDENT_UNIONS = 465   # of the 2035 kept rows, 470 reach 0.5 (99.8 % of them at IoU 0.9 or more)
 
 
 def test_the_shipped_several_part_constants_are_the_fit_of_the_kept_rows():
