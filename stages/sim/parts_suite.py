@@ -45,7 +45,9 @@ and 550-597 with that method again and fitted the several-part confidence on the
 them too); :data:`SEVENTH_HELD_OUT_SEEDS` those of session 26's final method: spent (session 27 looked at its
 grasp misses and segmentations); :data:`EIGHTH_HELD_OUT_SEEDS` those of session 27's final method: spent
 (session 28 looked at its stools and at a bottle and tuned the pruning on them); :data:`NINTH_HELD_OUT_SEEDS`
-those of a session 28 method whose pruning could leave one part (stopped after 155 rows, stool 967 looked at): spent.
+those of a session 28 method whose pruning could leave one part (stopped after 155 rows, stool 967 looked at): spent;
+:data:`TENTH_HELD_OUT_SEEDS` those of session 28's final method: spent (session 29 looked at its stools and fitted
+the several-part confidence on it).
 """
 
 from __future__ import annotations
@@ -66,7 +68,7 @@ PLACEMENTS = ("table", "air")
 CONDITIONS = ("ideal", "realistic")
 VIEW_COUNTS = (3, 5)
 TUNING_SEEDS = tuple(range(0, 16))
-HELD_OUT_SEEDS = tuple(range(1050, 1098))
+HELD_OUT_SEEDS = tuple(range(1150, 1198))
 FIRST_HELD_OUT_SEEDS = tuple(range(300, 348))
 SECOND_HELD_OUT_SEEDS = tuple(range(350, 398))
 THIRD_HELD_OUT_SEEDS = tuple(range(450, 498))
@@ -76,6 +78,7 @@ SIXTH_HELD_OUT_SEEDS = tuple(range(650, 698))
 SEVENTH_HELD_OUT_SEEDS = tuple(range(750, 798))
 EIGHTH_HELD_OUT_SEEDS = tuple(range(850, 898))
 NINTH_HELD_OUT_SEEDS = tuple(range(950, 998))
+TENTH_HELD_OUT_SEEDS = tuple(range(1050, 1098))
 SIZE_RANGE_M = (0.08, 0.30)          # the object's largest dimension
 TABLE_PLANE = (0.0, 0.0, 1.0, 0.0)   # the table z = 0, object above it
 SEED_BASE = 70_000                   # this suite's random streams, apart from the realistic suite's
