@@ -691,6 +691,8 @@ def _segment_within(image, region, holes, colours=None):
     resolution."""
     H, W = image.shape[:2]
     ys, xs = np.nonzero(region)
+    if len(ys) == 0:  # the others' hull projects wholly outside this view: nowhere to search
+        return None
     pad = int(0.25 * max(ys.max() - ys.min(), xs.max() - xs.min())) + 4
     y0, y1 = max(int(ys.min()) - pad, 0), min(int(ys.max()) + pad + 1, H)
     x0, x1 = max(int(xs.min()) - pad, 0), min(int(xs.max()) + pad + 1, W)
