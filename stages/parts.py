@@ -179,6 +179,8 @@ def _occupancy(masks, views, lo, hi, voxels, plane, frame_cuts=False):
     """The silhouettes' intersection on a grid over the box [lo, hi]: (occupied (nx, ny, nz), origin, size).
     Outside a view's frame that view cuts nothing, unless ``frame_cuts``."""
     size = float((hi - lo).max() / voxels)
+    if not size > 0:  # a carved cloud of one point (silhouettes whose cones meet nowhere else): one voxel
+        size = 1e-9
     n = np.maximum(np.ceil((hi - lo) / size).astype(int), 1)
     axes = [lo[i] + size * (np.arange(n[i]) + 0.5) for i in range(3)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
@@ -189,6 +191,7 @@ def _occupancy(masks, views, lo, hi, voxels, plane, frame_cuts=False):
         front = pc[:, 2] > 1e-9
         uv = np.full((len(grid), 2), -1.0)
         uv[front] = v.camera.project(pc[front])
+        uv[~np.isfinite(uv)] = -1.0   # past where the lens model holds: not in the frame
         H, W = m.shape
         iu, iv = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
         seen = front & (iu >= 0) & (iv >= 0) & (iu < W) & (iv < H)
@@ -907,7 +910,8 @@ def seen_grow_start(X_prev, hull, masks, views):
         left, (x0, y0, x1, y1) = got
         front = (C - v.world_from_camera[:3, 3]) @ v.world_from_camera[:3, 2] > 1e-9
         uv = np.full((len(C), 2), -1)
-        uv[front] = np.rint(v.camera.project(apply(invert(v.world_from_camera), C[front]))).astype(int) - [x0, y0]
+        p = v.camera.project(apply(invert(v.world_from_camera), C[front]))
+        uv[front] = np.where(np.isfinite(p), np.rint(p), -1).astype(int) - [x0, y0]
         ok = front & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < x1 - x0) & (uv[:, 1] < y1 - y0)
         count[ok] += left[uv[ok, 1], uv[ok, 0]]
     sel = (count >= SEEN_GROW_VIEWS) & ~sq.union_contains(X_prev, C)

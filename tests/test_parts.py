@@ -707,6 +707,22 @@ def test_the_unions_outside_rows_and_their_derivatives():
             assert (np.sign(fd[big]) == np.sign(J[out, col][big])).all(), col
 
 
+def test_a_carved_cloud_of_one_point_gives_a_hull_without_nans():
+    """Silhouettes whose cones meet in one place only (segment auto had taken a small distractor in each of three
+    views, the suite's seed 1194): the carve's points collapsed to one, and the hull's voxel size was 0 / 0."""
+    import warnings
+
+    from stages.parts import visual_hull
+    from stages.sim import parts_suite as ps
+
+    cap = ps.parts_capture(0, "ideal", "mug", 3, "table")
+    one_point = np.repeat(cap.scene.solid.centre[None], 5, axis=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        hull = visual_hull(cap.masks, cap.views.views, one_point, 48)
+    assert np.isfinite(hull.size) and hull.size > 0 and np.isfinite(hull.origin).all()
+
+
 @pytest.mark.slow
 def test_a_stool_seen_from_three_views_is_cut_past_max_parts_then_pruned(monkeypatch):
     """Three views of a stool in the air (the multi-part suite's tuning seed 7, exact silhouettes): the cut under
