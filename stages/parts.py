@@ -1030,6 +1030,14 @@ def _polished_disagreement(X, masks, views, silhouettes, opt, refine_options, pl
     return prune_parts(Xp, masks, seen, 0.25 * opt.gain_abs)[1]
 
 
+# the BIC of the robust outline residuals saturates where one shape misses whole limbs (each boundary point counts
+# about its distance, however far): a stool's thin legs from three views, exact silhouettes, one part at 0.465 and
+# six at 0.177, where the BIC preferred the one by 1.0 (union IoU 0.10). Where the disagreement halves and falls by
+# CLEAR_GAIN_ABS times the absolute margin, no pose error or clutter explains the fall, and the BIC is not asked
+CLEAR_FALL = 0.5
+CLEAR_GAIN_ABS = 5.0
+
+
 def rule_step(best, cand, opt, forced, misses, fewer_slack=0.0):
     """One step of the model-selection rule: ``(best, misses)`` after weighing the candidate
     ``cand`` = (parts (K, 11), disagreement, BIC) against ``best`` (the same triple).
@@ -1037,7 +1045,8 @@ def rule_step(best, cand, opt, forced, misses, fewer_slack=0.0):
     Forced (``--parts N``): a candidate of N parts replaces the best. Auto: fewer parts that
     agree as well (within ``fewer_slack``) win, as many that agree better win, more parts win
     only when the disagreement falls by ``opt.gain`` of its value and by ``opt.gain_abs`` and
-    the BIC prefers them; ``misses`` counts the steps since more parts last helped."""
+    the BIC prefers them (or the fall is clear: to CLEAR_FALL of the value and by CLEAR_GAIN_ABS x
+    ``opt.gain_abs``); ``misses`` counts the steps since more parts last helped."""
     X, ek, bk = cand
     if forced:
         return (cand if len(X) == forced else best), misses
@@ -1045,7 +1054,9 @@ def rule_step(best, cand, opt, forced, misses, fewer_slack=0.0):
         return cand, misses + 1
     if len(X) == len(best[0]) and ek < best[1]:
         return cand, misses + 1
-    if len(X) > len(best[0]) and ek <= best[1] * (1 - opt.gain) and best[1] - ek >= opt.gain_abs and bk < best[2]:
+    falls = ek <= best[1] * (1 - opt.gain) and best[1] - ek >= opt.gain_abs
+    clear = ek <= CLEAR_FALL * best[1] and best[1] - ek >= CLEAR_GAIN_ABS * opt.gain_abs
+    if len(X) > len(best[0]) and falls and (bk < best[2] or clear):
         return cand, 0
     return best, misses + 1
 

@@ -777,6 +777,42 @@ def test_an_over_cut_that_only_absorbs_pose_error_is_not_kept():
     assert len(res.parts) <= 3 and union_iou(res.parts, cap.scene.solid, lo, hi) > 0.84
 
 
+def test_a_clear_fall_of_the_disagreement_is_not_vetoed_by_the_bic():
+    """The rule's BIC over robust outline residuals saturates where one shape misses whole limbs: the numbers of
+    a stool's one part and its over-cut (the suite's seed 1151, below). Where the disagreement halves and falls by
+    five times the absolute margin the BIC is not asked; a fall past the margins but not clear still needs it."""
+    from stages.parts import rule_step
+
+    opt = PartsOptions()
+    one = (np.zeros((1, 11)), 0.4646, 3077.83)
+    six = (np.zeros((6, 11)), 0.1771, 3078.88)           # BIC 1.05 worse
+    assert rule_step(one, six, opt, None, 1)[0] is six
+    two = (np.zeros((2, 11)), 0.2678, 3236.49)           # past the margins (42 %), not halved: the BIC decides
+    assert rule_step(one, two, opt, None, 1)[0] is one
+    small = (np.ones((1, 11)), 0.06, 300.0)
+    assert rule_step(small, (np.zeros((3, 11)), 0.029, 301.0), opt, None, 1)[0] is small   # halved, by under 0.05
+    assert rule_step(small, (np.zeros((3, 11)), 0.029, 299.0), opt, None, 1)[0][1] == 0.029
+
+
+@pytest.mark.slow
+def test_a_stool_whose_one_part_misses_its_legs_is_not_answered_with_one_part():
+    """A tall stool on a table from three views, exact silhouettes (the suite's seed 1151, spent): one
+    superquadric down its middle disagrees with the views by 0.46 (union IoU 0.10), and every candidate of
+    several parts, down to 0.12, was refused by the BIC (the six-part over-cut by 1.05). Measured with the
+    clear fall let through: six parts, disagreement 0.085, union IoU 0.463 (three views leave its legs' depth
+    ambiguous)."""
+    from stages.sim import parts_suite as ps
+
+    cap = ps.parts_capture(1151, "ideal", "stool", 3, "table")
+    res = reconstruct_viewset(cap.views, ReconstructOptions(support_plane=cap.support_plane), masks=cap.masks)
+    one = res.parts_info["tried"][0]
+    assert one["parts"] == 1 and one["disagreement"] > 0.4
+    assert len(res.parts) >= 4 and res.parts_info["polish"]["disagreement"] < 0.1
+    lo = cap.scene.solid.mesh(24)[0].min(axis=0) - 0.02
+    hi = cap.scene.solid.mesh(24)[0].max(axis=0) + 0.02
+    assert union_iou(res.parts, cap.scene.solid, lo, hi) > 0.43
+
+
 @pytest.mark.slow
 def test_a_hull_just_past_the_gate_needs_twice_the_margin(monkeypatch):
     """A standing cylinder among clutter, segmented (tests/test_grasp.py's grasp scene). Its carved hull was
