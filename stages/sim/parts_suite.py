@@ -47,7 +47,8 @@ grasp misses and segmentations); :data:`EIGHTH_HELD_OUT_SEEDS` those of session 
 (session 28 looked at its stools and at a bottle and tuned the pruning on them); :data:`NINTH_HELD_OUT_SEEDS`
 those of a session 28 method whose pruning could leave one part (stopped after 155 rows, stool 967 looked at): spent;
 :data:`TENTH_HELD_OUT_SEEDS` those of session 28's final method: spent (session 29 looked at its stools and fitted
-the several-part confidence on it).
+the several-part confidence on it); :data:`ELEVENTH_HELD_OUT_SEEDS` those of session 29's final method: spent
+(session 30 looked at a stool and a hammer's segmentation).
 """
 
 from __future__ import annotations
@@ -68,7 +69,7 @@ PLACEMENTS = ("table", "air")
 CONDITIONS = ("ideal", "realistic")
 VIEW_COUNTS = (3, 5)
 TUNING_SEEDS = tuple(range(0, 16))
-HELD_OUT_SEEDS = tuple(range(1150, 1198))
+HELD_OUT_SEEDS = tuple(range(1250, 1298))
 FIRST_HELD_OUT_SEEDS = tuple(range(300, 348))
 SECOND_HELD_OUT_SEEDS = tuple(range(350, 398))
 THIRD_HELD_OUT_SEEDS = tuple(range(450, 498))
@@ -79,6 +80,7 @@ SEVENTH_HELD_OUT_SEEDS = tuple(range(750, 798))
 EIGHTH_HELD_OUT_SEEDS = tuple(range(850, 898))
 NINTH_HELD_OUT_SEEDS = tuple(range(950, 998))
 TENTH_HELD_OUT_SEEDS = tuple(range(1050, 1098))
+ELEVENTH_HELD_OUT_SEEDS = tuple(range(1150, 1198))
 SIZE_RANGE_M = (0.08, 0.30)          # the object's largest dimension
 TABLE_PLANE = (0.0, 0.0, 1.0, 0.0)   # the table z = 0, object above it
 SEED_BASE = 70_000                   # this suite's random streams, apart from the realistic suite's
