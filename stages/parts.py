@@ -1038,15 +1038,15 @@ CLEAR_FALL = 0.5
 CLEAR_GAIN_ABS = 5.0
 
 
-def rule_step(best, cand, opt, forced, misses, fewer_slack=0.0):
+def rule_step(best, cand, opt, forced, misses, fewer_slack=0.0, clear=True):
     """One step of the model-selection rule: ``(best, misses)`` after weighing the candidate
     ``cand`` = (parts (K, 11), disagreement, BIC) against ``best`` (the same triple).
 
     Forced (``--parts N``): a candidate of N parts replaces the best. Auto: fewer parts that
     agree as well (within ``fewer_slack``) win, as many that agree better win, more parts win
     only when the disagreement falls by ``opt.gain`` of its value and by ``opt.gain_abs`` and
-    the BIC prefers them (or the fall is clear: to CLEAR_FALL of the value and by CLEAR_GAIN_ABS x
-    ``opt.gain_abs``); ``misses`` counts the steps since more parts last helped."""
+    the BIC prefers them (or, with ``clear``, the fall is clear: to CLEAR_FALL of the value and by
+    CLEAR_GAIN_ABS x ``opt.gain_abs``); ``misses`` counts the steps since more parts last helped."""
     X, ek, bk = cand
     if forced:
         return (cand if len(X) == forced else best), misses
@@ -1055,7 +1055,7 @@ def rule_step(best, cand, opt, forced, misses, fewer_slack=0.0):
     if len(X) == len(best[0]) and ek < best[1]:
         return cand, misses + 1
     falls = ek <= best[1] * (1 - opt.gain) and best[1] - ek >= opt.gain_abs
-    clear = ek <= CLEAR_FALL * best[1] and best[1] - ek >= CLEAR_GAIN_ABS * opt.gain_abs
+    clear = clear and ek <= CLEAR_FALL * best[1] and best[1] - ek >= CLEAR_GAIN_ABS * opt.gain_abs
     if len(X) > len(best[0]) and falls and (bk < best[2] or clear):
         return cand, 0
     return best, misses + 1
@@ -1107,7 +1107,8 @@ def _selection_rule(opt, forced):
         return f"forced: --parts {forced}"
     return (f"auto: K parts replace fewer only when the silhouettes' disagreement (1 - IoU, mean over views) falls "
             f"by >= {opt.gain:.0%} of its value and by >= {opt.gain_abs:g}, and the BIC of the robust outline "
-            "residuals (11 parameters a part) prefers them; fewer parts that agree as well win")
+            f"residuals (11 parameters a part) prefers them or the disagreement halves and falls by >= "
+            f"{CLEAR_GAIN_ABS * opt.gain_abs:g}; fewer parts that agree as well win")
 
 
 @dataclass(frozen=True)

@@ -416,7 +416,8 @@ def _search_counts(one, sc, fit_one, opt, forced, say):
         bk = _robust_bic(union_distance(X, sc.S)[0], sc.scale, len(X))
         tried.append({"pieces": k, "parts": len(X), "disagreement": ek, "bic": bk})
         say(f"parts: {k} pieces -> {len(X)} parts, disagreement {ek:.3f}")
-        best, misses = rule_step(best, (X, ek, bk), opt, forced, misses)
+        # the BIC always asked: the clear fall that passes it was measured on silhouettes only
+        best, misses = rule_step(best, (X, ek, bk), opt, forced, misses, clear=False)
     return best, tried, fits
 
 

@@ -787,6 +787,7 @@ def test_a_clear_fall_of_the_disagreement_is_not_vetoed_by_the_bic():
     one = (np.zeros((1, 11)), 0.4646, 3077.83)
     six = (np.zeros((6, 11)), 0.1771, 3078.88)           # BIC 1.05 worse
     assert rule_step(one, six, opt, None, 1)[0] is six
+    assert rule_step(one, six, opt, None, 1, clear=False)[0] is one   # the clouds' rule: the BIC always asked
     two = (np.zeros((2, 11)), 0.2678, 3236.49)           # past the margins (42 %), not halved: the BIC decides
     assert rule_step(one, two, opt, None, 1)[0] is one
     small = (np.ones((1, 11)), 0.06, 300.0)
