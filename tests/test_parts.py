@@ -811,7 +811,7 @@ def test_a_stool_whose_one_part_misses_its_legs_is_not_answered_with_one_part():
     assert len(res.parts) >= 4 and res.parts_info["polish"]["disagreement"] < 0.1
     lo = cap.scene.solid.mesh(24)[0].min(axis=0) - 0.02
     hi = cap.scene.solid.mesh(24)[0].max(axis=0) + 0.02
-    assert union_iou(res.parts, cap.scene.solid, lo, hi) > 0.43
+    assert union_iou(res.parts, cap.scene.solid, lo, hi) > 0.44
 
 
 @pytest.mark.slow

@@ -601,15 +601,15 @@ def test_views_that_agree_are_left_alone_and_two_views_are_not_checked(three_vie
 
 
 def test_a_view_the_others_hull_falls_outside_of_is_left_alone(three_views):
-    # the held-out parts suite's seed 1194 (a hammer in the air, three views, segmented) ended in a traceback
-    # here: the other views' hull projected wholly outside one image, and the search inside it had no pixels
+    """The parts suite's seed 1194 (a hammer in the air, three views, segmented) ended in a traceback here: the
+    other views' hull projected wholly outside one image, and the search inside it had no pixels."""
     from stages.geometry.rotations import matrix_from_axis_angle
     from stages.segment import agree_across_views
 
     images, exact, cams = three_views
     cam0, world_from_camera0 = cams[0]
     turned = world_from_camera0.copy()
-    turned[:3, :3] = world_from_camera0[:3, :3] @ matrix_from_axis_angle([0, 1, 0], np.radians(70))   # looks 70 deg away from the object
+    turned[:3, :3] = world_from_camera0[:3, :3] @ matrix_from_axis_angle([0, 1, 0], np.radians(70))   # looks away
     notes = []
     got = agree_across_views(images, [m.copy() for m in exact], [(cam0, turned)] + cams[1:], notes=notes)
     assert all(np.array_equal(a, b) for a, b in zip(got, exact)) and notes == []
