@@ -851,6 +851,15 @@ def prune_parts(X, masks, views, tolerance, least=2):
     return X[keep], e
 
 
+def most_needed(X, masks, views, count):
+    """The ``count`` of the parts ``X`` (K, 11) the silhouettes need most: the part whose removal they miss
+    least dropped, one at a time, while more than ``count`` are left (in their order)."""
+    subset, keep = SubsetDisagreement(X, masks, views), list(range(len(X)))
+    while len(keep) > count:
+        keep.remove(min(keep, key=lambda j: subset([i for i in keep if i != j])))
+    return X[keep]
+
+
 @dataclass
 class PartsDecision:
     parts: np.ndarray       # (K, 11) the chosen parts
@@ -932,9 +941,7 @@ def _seen_grow(best, hull, masks, views, silhouettes, opt, refine_options, plane
         if X0 is None:
             return best
         if len(X0) > opt.max_parts:
-            subset, keep = SubsetDisagreement(X0[:-1], masks, views), list(range(len(X0) - 1))
-            keep.remove(min(keep, key=lambda j: subset([i for i in keep if i != j])))
-            X0 = np.vstack([X0[keep], X0[-1:]])
+            X0 = np.vstack([most_needed(X0[:-1], masks, views, opt.max_parts - 1), X0[-1:]])
         ek, _, X, bk = _best_start([("seen grow", X0)], len(X0), masks, views, silhouettes, opt, refine_options,
                                    plane, None, tried, fields)
         new = rule_step(best, (X, ek, bk), opt, None, 0, fewer_slack=0.25 * opt.gain_abs)[0]
@@ -998,10 +1005,7 @@ def _over_cut(partitions, best, hull, masks, views, silhouettes, opt, refine_opt
     if len(X) > opt.max_parts:
         # by need, not by size (the largest had been kept: a stool from three views in the air, its seat cut in
         # three and a ghost, kept all four and lost two legs: IoU 0.54; by need 0.72)
-        subset, keep = SubsetDisagreement(X, masks, views), list(range(len(X)))
-        while len(keep) > opt.max_parts:
-            keep.remove(min(keep, key=lambda j: subset([i for i in keep if i != j])))
-        X = X[keep]
+        X = most_needed(X, masks, views, opt.max_parts)
         ek, _, X, bk = _best_start([("over-cut, most needed", X)], len(pieces), masks, views, silhouettes, opt,
                                    refine_options, plane, None, tried, fields)
     new = rule_step(best, (X, ek, bk), opt, None, 0, fewer_slack=0.25 * opt.gain_abs)[0]
@@ -1055,8 +1059,8 @@ def rule_step(best, cand, opt, forced, misses, fewer_slack=0.0, clear=True):
     if len(X) == len(best[0]) and ek < best[1]:
         return cand, misses + 1
     falls = ek <= best[1] * (1 - opt.gain) and best[1] - ek >= opt.gain_abs
-    clear = clear and ek <= CLEAR_FALL * best[1] and best[1] - ek >= CLEAR_GAIN_ABS * opt.gain_abs
-    if len(X) > len(best[0]) and falls and (bk < best[2] or clear):
+    clearly = clear and ek <= CLEAR_FALL * best[1] and best[1] - ek >= CLEAR_GAIN_ABS * opt.gain_abs
+    if len(X) > len(best[0]) and falls and (bk < best[2] or clearly):
         return cand, 0
     return best, misses + 1
 

@@ -723,6 +723,24 @@ def test_a_carved_cloud_of_one_point_gives_a_hull_without_nans():
     assert np.isfinite(hull.size) and hull.size > 0 and np.isfinite(hull.origin).all()
 
 
+def test_the_most_needed_parts_are_kept_in_their_order():
+    """A mug's two true parts and a small block hidden inside its body: the block is the part the silhouettes
+    miss least, and the other two are kept as they were given."""
+    from stages.parts import most_needed
+    from stages.sim import parts_suite as ps
+
+    cap = ps.parts_capture(0, "ideal", "mug", 3, "table")
+    with np.errstate(all="ignore"):
+        truth = np.array([p.equivalent_superquadric() for p in cap.scene.solid.parts()])
+    truth[:, 3:5] = np.clip(truth[:, 3:5], 0.1, 1.9)
+    body = truth[np.argmax([sq.volume_of(x) for x in truth])]
+    hidden = np.r_[0.4 * body[:3], 0.5, 0.5, body[5:]]   # larger than the handle: kept by size, not by need
+    X = np.vstack([truth[:1], hidden[None], truth[1:]])
+    kept = most_needed(X, cap.masks, cap.views.views, len(truth))
+    assert np.array_equal(kept, truth)
+    assert np.array_equal(most_needed(X, cap.masks, cap.views.views, 3), X)
+
+
 @pytest.mark.slow
 def test_a_stool_seen_from_three_views_is_cut_past_max_parts_then_pruned(monkeypatch):
     """Three views of a stool in the air (the multi-part suite's tuning seed 7, exact silhouettes): the cut under
