@@ -971,14 +971,29 @@ def _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, prune,
     return X, e, bic(outline_residuals(X, silhouettes), 11 * len(X)), rinfo
 
 
+class _Trials(list):
+    """The candidates tried (the list ``fit.parts.tried`` records) and their refinements by start (``refined``): a
+    start met again is refined once (a partition offered for two numbers of parts after a jumping cut, whose first
+    ``--max-parts`` pieces are the same, or a grow from the same parts: 5 % of the held-out suites' candidates)."""
+
+    def __init__(self, *entries):
+        super().__init__(*entries)
+        self.refined = {}
+
+
 def _best_start(starts, k, masks, views, silhouettes, opt, refine_options, plane, forced, tried, fields=None):
     """The better of the starts [(how, (K, 11) parts)] for k pieces, each refined as a union and appended to
-    ``tried``: (disagreement, how, parts, BIC). (Screening them, each refined a third of its evaluations and
-    only the better one the rest, was tried: 7 % less CPU, 0.010 less union IoU with exact silhouettes on
-    the tuning seeds; a grown start behind after a third of its solve can end ahead.)"""
+    ``tried`` (a ``_Trials``): (disagreement, how, parts, BIC). (Screening them, each refined a third of its
+    evaluations and only the better one the rest, was tried: 7 % less CPU, 0.010 less union IoU with exact
+    silhouettes on the tuning seeds; a grown start behind after a third of its solve can end ahead.)"""
     cands = []
     for how, X0 in starts:
-        X, ek, bk, rinfo = _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, not forced, fields)
+        X0 = np.asarray(X0, float)
+        key = (X0.shape, X0.tobytes(), not forced)
+        if key not in tried.refined:
+            tried.refined[key] = _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, not forced,
+                                            fields)
+        X, ek, bk, rinfo = tried.refined[key]
         cands.append((ek, how, X, bk))
         tried.append({"start": how, "pieces": k, "parts": len(X), "disagreement": ek, "bic": bk, "refine": rinfo})
     return min(cands, key=lambda c: c[0])
@@ -1206,7 +1221,7 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
     partitions = HullPartitions(hull, max_k, 1.01 if forced else opt.split_convexity, 0 if forced else EXTRA_PIECES)
     e1 = disagreement(one, masks, views) if e1 is None else e1
     best = (one, e1, bic(outline_residuals(one, silhouettes), 11))
-    tried = [{"parts": 1, "disagreement": e1, "bic": best[2]}]
+    tried = _Trials([{"parts": 1, "disagreement": e1, "bic": best[2]}])
     last, misses = one, 0
     for k in range(2, max_k + 1):
         if misses >= 2:  # two numbers of parts in a row that did not help: more will not either
@@ -1241,7 +1256,7 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
                             f"(tried up to {max((t['parts'] for t in tried), default=1)})")
     chosen, poses = _polish(best, masks, views, silhouettes, opt, refine_options, plane, info, camera_sigma, fields)
     n = len(chosen)
-    info.update(chosen=n, tried=tried, voxel_size=hull.size, time_s=time.perf_counter() - t0,
+    info.update(chosen=n, tried=list(tried), voxel_size=hull.size, time_s=time.perf_counter() - t0,
                 reason="forced" if forced else ("one superquadric explains the silhouettes as well" if n == 1
                                                 else f"{n} parts agree clearly better"))
     log.info("parts: %d chosen (%s; tried %s), %.0f ms", n, info["reason"],
