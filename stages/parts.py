@@ -974,11 +974,12 @@ def _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, prune,
 class _Trials(list):
     """The candidates tried (the list ``fit.parts.tried`` records) and their refinements by start (``refined``): a
     start met again is refined once (a partition offered for two numbers of parts after a jumping cut, whose first
-    ``--max-parts`` pieces are the same, or a grow from the same parts: 5 % of the held-out suites' candidates)."""
+    ``--max-parts`` pieces are the same, or a grow from the same parts: 5 % of the held-out suites' candidates);
+    and the polished unions (``polished``, see ``_polished_union``)."""
 
     def __init__(self, *entries):
         super().__init__(*entries)
-        self.refined = {}
+        self.refined, self.polished = {}, {}
 
 
 def _best_start(starts, k, masks, views, silhouettes, opt, refine_options, plane, forced, tried, fields=None):
@@ -1030,22 +1031,33 @@ def _over_cut(partitions, best, hull, masks, views, silhouettes, opt, refine_opt
     # Its parts absorb what the cameras' pose error leaves (a T handle from three views, segmented: 0.033 -> 0.020
     # through the given poses, six parts for two, IoU 0.70; polished both, 0.019 against 0.020: three parts, 0.75)
     e_best, e_new = (_polished_disagreement(c[0], masks, views, silhouettes, opt, refine_options, plane, camera_sigma,
-                                            fields) for c in (best, new))
+                                            fields, tried) for c in (best, new))
     tried.append({"start": "over-cut, polished", "pieces": len(pieces), "parts": len(new[0]), "disagreement": e_new,
                   "bic": None, "against": e_best})
     return new if e_new <= e_best * (1 - opt.gain) and e_best - e_new >= opt.gain_abs else best
 
 
-def _polished_disagreement(X, masks, views, silhouettes, opt, refine_options, plane, camera_sigma, fields):
-    """The disagreement of the parts ``X`` once polished as ``_polish`` polishes the chosen (restarted solves, every
-    camera corrected under ``camera_sigma``), pruned, through the corrected cameras (1, the most, if it failed)."""
-    Xp, rinfo = refine_union(X, silhouettes, opt, refine_options, plane, opt.polish_evals, opt.restart_evals,
-                             camera_sigma, fields)
+def _polished_union(X, views, silhouettes, opt, refine_options, plane, camera_sigma, fields, tried):
+    """The parts ``X`` refined in restarted solves with every camera corrected under ``camera_sigma`` (the
+    polish), once per reconstruction (``tried.polished``: the over-cut's weighing polishes the union that is then
+    chosen): ((K, 11) parts, refine info (a copy), the views through the corrected cameras)."""
+    key = (X.shape, np.asarray(X, float).tobytes())
+    if key not in tried.polished:
+        tried.polished[key] = refine_union(X, silhouettes, opt, refine_options, plane, opt.polish_evals,
+                                           opt.restart_evals, camera_sigma, fields)
+    Xp, rinfo = tried.polished[key]
     cams = rinfo.get("cameras")
-    if not np.all(np.isfinite(Xp)):
-        return 1.0
     seen = views if cams is None else [replace(v, world_from_camera=corrected_pose(v.camera_from_world, c[:3], c[3:]))
                                        for v, c in zip(views, cams)]
+    return Xp, dict(rinfo), seen
+
+
+def _polished_disagreement(X, masks, views, silhouettes, opt, refine_options, plane, camera_sigma, fields, tried):
+    """The disagreement of the parts ``X`` once polished as ``_polish`` polishes the chosen (``_polished_union``),
+    pruned, through the corrected cameras (1, the most, if it failed)."""
+    Xp, _, seen = _polished_union(X, views, silhouettes, opt, refine_options, plane, camera_sigma, fields, tried)
+    if not np.all(np.isfinite(Xp)):
+        return 1.0
     return prune_parts(Xp, masks, seen, 0.25 * opt.gain_abs)[1]
 
 
@@ -1080,7 +1092,7 @@ def rule_step(best, cand, opt, forced, misses, fewer_slack=0.0, clear=True):
     return best, misses + 1
 
 
-def _polish(best, masks, views, silhouettes, opt, refine_options, plane, info, camera_sigma=None, fields=None):
+def _polish(best, masks, views, silhouettes, opt, refine_options, plane, info, tried, camera_sigma=None, fields=None):
     """The chosen (parts, disagreement, BIC) refined further in restarted solves (``refine_union``'s
     ``restart``), with every camera's pose corrected under ``camera_sigma`` when given (the one-part
     refinement's prior: no view's pose is exact, and a union refined on wrong poses fits their error),
@@ -1091,13 +1103,9 @@ def _polish(best, masks, views, silhouettes, opt, refine_options, plane, info, c
     X = best[0]
     if len(X) < 2 or opt.polish_evals <= 0:
         return X, None
-    Xp, rinfo = refine_union(X, silhouettes, opt, refine_options, plane, opt.polish_evals, opt.restart_evals,
-                             camera_sigma, fields)
+    Xp, rinfo, seen = _polished_union(X, views, silhouettes, opt, refine_options, plane, camera_sigma, fields, tried)
     cams = rinfo.pop("cameras", None)
-    seen = views
     if cams is not None:
-        seen = [replace(v, world_from_camera=corrected_pose(v.camera_from_world, c[:3], c[3:])) for v, c in
-                zip(views, cams)]
         rinfo["camera_turn_deg"] = [float(np.degrees(np.linalg.norm(c[:3]))) for c in cams]
         rinfo["camera_shift"] = [float(np.linalg.norm(c[3:])) for c in cams]
     ep = math.inf
@@ -1254,9 +1262,9 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
     if forced and len(best[0]) != forced:
         raise ShapesilError(f"--parts {forced}: found no start of {forced} parts in the visual hull "
                             f"(tried up to {max((t['parts'] for t in tried), default=1)})")
-    chosen, poses = _polish(best, masks, views, silhouettes, opt, refine_options, plane, info, camera_sigma, fields)
-    n = len(chosen)
-    info.update(chosen=n, tried=list(tried), voxel_size=hull.size, time_s=time.perf_counter() - t0,
+    chosen, poses = _polish(best, masks, views, silhouettes, opt, refine_options, plane, info, tried, camera_sigma,
+                            fields)
+    info.update(chosen=(n := len(chosen)), tried=list(tried), voxel_size=hull.size, time_s=time.perf_counter() - t0,
                 reason="forced" if forced else ("one superquadric explains the silhouettes as well" if n == 1
                                                 else f"{n} parts agree clearly better"))
     log.info("parts: %d chosen (%s; tried %s), %.0f ms", n, info["reason"],
