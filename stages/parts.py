@@ -951,14 +951,41 @@ def _seen_grow(best, hull, masks, views, silhouettes, opt, refine_options, plane
     return best
 
 
+# thinning tries, each step, this many of the parts whose removal the silhouettes miss least (before refining)
+THIN_TRIES = 2
+
+
+def _thin(best, masks, views, silhouettes, opt, refine_options, plane, tried, fields):
+    """Fewer parts that agree as well: while the best has three or more, each of the THIN_TRIES parts the
+    silhouettes miss least is dropped in turn and the rest refined as a union; the better replaces the best
+    when it agrees within a quarter of the absolute margin of the best *before thinning* (so the steps cannot
+    add up). Three views leave a stool's legs ambiguous: the search's six parts, two of them ghosts between
+    the legs, met the silhouettes to 0.007 at union IoU 0.77 (held-out seed 1287, on a table, exact
+    silhouettes); thinned twice, the other parts took the ghosts' place, four parts at 0.009, IoU 0.96.
+    (``prune_parts`` drops parts without refining the rest, which then leave the ghosts' pixels bare.)"""
+    e0 = best[1]
+    while len(best[0]) >= 3:
+        X = best[0]
+        subset = SubsetDisagreement(X, masks, views)
+        order = sorted(range(len(X)), key=lambda j: subset([i for i in range(len(X)) if i != j]))
+        starts = [("thinned", np.delete(X, j, axis=0)) for j in order[:THIN_TRIES]]
+        ek, _, Xn, bk = _best_start(starts, len(X) - 1, masks, views, silhouettes, opt, refine_options, plane, None,
+                                    tried, fields)
+        if len(Xn) >= len(X) or ek > e0 + 0.25 * opt.gain_abs:
+            return best
+        best = (Xn, ek, bk)
+    return best
+
+
 def _after_search(best, partitions, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields,
                   camera_sigma):
     """Auto, after the search over K: the over-cut where a cut jumped (``_over_cut``), then parts grown where the
-    views show them (``_seen_grow``). Returns the best."""
+    views show them (``_seen_grow``), then the best thinned (``_thin``). Returns the best."""
     if partitions.jumped and best[1] >= opt.gain_abs:
         best = _over_cut(partitions, best, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields,
                          camera_sigma)
-    return _seen_grow(best, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields)
+    best = _seen_grow(best, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields)
+    return _thin(best, masks, views, silhouettes, opt, refine_options, plane, tried, fields)
 
 
 def _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, prune, fields=None):
