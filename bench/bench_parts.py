@@ -277,7 +277,7 @@ def scene_row(seed, family, condition, views, placement, parts, max_parts, peer,
                logit=float(logit_from(r.quality["features"])))
     # what the model selection tried (to replay a different rule on the same candidates) and where the time went
     pi = r.parts_info or {}
-    keys = ("start", "pieces", "parts", "disagreement", "bic")
+    keys = ("start", "pieces", "parts", "disagreement", "bic", "dropped_disagreement")
     row.update(tried=[{k: t.get(k) for k in keys} for t in pi.get("tried", [])],
                t_parts=float(pi.get("time_s", 0.0)), t_one_part=float(r.refine_info.time_s if r.refine_info else 0.0))
     row.update(score(X, cap.scene.solid, cells))

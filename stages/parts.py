@@ -967,10 +967,14 @@ def _thin(best, masks, views, silhouettes, opt, refine_options, plane, tried, fi
     while len(best[0]) >= 3:
         X = best[0]
         subset = SubsetDisagreement(X, masks, views)
-        order = sorted(range(len(X)), key=lambda j: subset([i for i in range(len(X)) if i != j]))
-        starts = [("thinned", np.delete(X, j, axis=0)) for j in order[:THIN_TRIES]]
+        bare = [subset([i for i in range(len(X)) if i != j]) for j in range(len(X))]
+        order = np.argsort(bare, kind="stable")[:THIN_TRIES]
+        starts = [("thinned", np.delete(X, j, axis=0)) for j in order]
+        n = len(tried)
         ek, _, Xn, bk = _best_start(starts, len(X) - 1, masks, views, silhouettes, opt, refine_options, plane, None,
                                     tried, fields)
+        for t, j in zip(tried[n:], order):
+            t["dropped_disagreement"] = float(bare[j])
         if len(Xn) >= len(X) or ek > e0 + 0.25 * opt.gain_abs:
             return best
         best = (Xn, ek, bk)

@@ -832,6 +832,24 @@ def test_a_stool_whose_one_part_misses_its_legs_is_not_answered_with_one_part():
     assert union_iou(res.parts, cap.scene.solid, lo, hi) > 0.44
 
 
+def test_a_stools_ghost_legs_are_thinned_away():
+    """A stool on a table from three views, exact silhouettes (the suite's seed 1287, spent): the search's best,
+    six parts grown where the views show them, met the silhouettes to 0.007 at union IoU 0.77, two of its parts
+    ghosts between the legs. Thinned (a part dropped, the rest refined, kept when it agrees as well): four parts,
+    the seat and three legs, 0.009, union IoU 0.953 measured."""
+    from stages.sim import parts_suite as ps
+
+    cap = ps.parts_capture(1287, "ideal", "stool", 3, "table")
+    res = reconstruct_viewset(cap.views, ReconstructOptions(support_plane=cap.support_plane), masks=cap.masks)
+    tried = res.parts_info["tried"]
+    assert any(t.get("start") == "seen grow" and t["parts"] == 6 and t["disagreement"] < 0.01 for t in tried)
+    assert any(t.get("start") == "thinned" for t in tried)
+    assert len(res.parts) == cap.doc["suite"]["parts"] == 4
+    lo = cap.scene.solid.mesh(24)[0].min(axis=0) - 0.02
+    hi = cap.scene.solid.mesh(24)[0].max(axis=0) + 0.02
+    assert union_iou(res.parts, cap.scene.solid, lo, hi) > 0.93
+
+
 @pytest.mark.slow
 def test_a_hull_just_past_the_gate_needs_twice_the_margin(monkeypatch):
     """A standing cylinder among clutter, segmented (tests/test_grasp.py's grasp scene). Its carved hull was
