@@ -48,7 +48,8 @@ grasp misses and segmentations); :data:`EIGHTH_HELD_OUT_SEEDS` those of session 
 those of a session 28 method whose pruning could leave one part (stopped after 155 rows, stool 967 looked at): spent;
 :data:`TENTH_HELD_OUT_SEEDS` those of session 28's final method: spent (session 29 looked at its stools and fitted
 the several-part confidence on it); :data:`ELEVENTH_HELD_OUT_SEEDS` those of session 29's final method: spent
-(session 30 looked at a stool and a hammer's segmentation).
+(session 30 looked at a stool and a hammer's segmentation); :data:`TWELFTH_HELD_OUT_SEEDS` those of session 30's
+final method: spent (session 31 looked at its stools and tuned the thinning and the views' consensus on them).
 """
 
 from __future__ import annotations
@@ -69,7 +70,7 @@ PLACEMENTS = ("table", "air")
 CONDITIONS = ("ideal", "realistic")
 VIEW_COUNTS = (3, 5)
 TUNING_SEEDS = tuple(range(0, 16))
-HELD_OUT_SEEDS = tuple(range(1250, 1298))
+HELD_OUT_SEEDS = tuple(range(1350, 1398))
 FIRST_HELD_OUT_SEEDS = tuple(range(300, 348))
 SECOND_HELD_OUT_SEEDS = tuple(range(350, 398))
 THIRD_HELD_OUT_SEEDS = tuple(range(450, 498))
@@ -81,6 +82,7 @@ EIGHTH_HELD_OUT_SEEDS = tuple(range(850, 898))
 NINTH_HELD_OUT_SEEDS = tuple(range(950, 998))
 TENTH_HELD_OUT_SEEDS = tuple(range(1050, 1098))
 ELEVENTH_HELD_OUT_SEEDS = tuple(range(1150, 1198))
+TWELFTH_HELD_OUT_SEEDS = tuple(range(1250, 1298))
 SIZE_RANGE_M = (0.08, 0.30)          # the object's largest dimension
 TABLE_PLANE = (0.0, 0.0, 1.0, 0.0)   # the table z = 0, object above it
 SEED_BASE = 70_000                   # this suite's random streams, apart from the realistic suite's
