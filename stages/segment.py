@@ -732,8 +732,9 @@ def agree_across_views(images, masks, cameras, holes="fill", notes=None, names=N
     """Step 5: a silhouette the other views' cameras say cannot be the object (it lies
     outside the projection of their visual hull: a distractor taken for the object, or
     a blob merged with it) is searched for again inside that projection, and the new
-    one kept when it makes every view agree better. Needs three or more views and the
-    cameras [(Camera, world_from_camera)]. Returns the masks; remarks go to ``notes``."""
+    one kept when it makes every view agree better; with four or more, views still far outside are searched
+    for again inside the hull of the views that agree with one another (``_repair_by_consensus``). Needs three
+    or more views and the cameras [(Camera, world_from_camera)]. Returns the masks; remarks go to ``notes``."""
     n = len(masks)
     if cameras is None or n < 3 or len(cameras) != n:
         return masks
@@ -769,6 +770,8 @@ def agree_across_views(images, masks, cameras, holes="fill", notes=None, names=N
                          f"agrees to {min(score):.2f}); to choose among several objects, give their silhouettes "
                          "(or use --segment-method nonblack or color, which keep every part) and --object "
                          "largest|nearest|X,Y,Z")
+    if n >= 4 and min(score) < 0.5:
+        masks, score, regions = _repair_by_consensus(images, masks, cameras, holes, score, regions, notes, names)
     # what is left sticking out of the others' hull (a blob merged with the object) is cut off, at half
     # the margin: the others' hull only ever over-estimates where the object is
     for i in range(n):
@@ -781,6 +784,61 @@ def agree_across_views(images, masks, cameras, holes="fill", notes=None, names=N
                              "lay outside the other views' visual hull and was cut off")
             masks[i] = fill_holes(cut) if holes == "fill" else cut
     return masks
+
+
+CONSENSUS = 0.9   # three views agree with one another when each lies this much inside the hull of the other two
+
+
+def _consensus(masks, cameras):
+    """The views that see the same thing: the three whose silhouettes each lie CONSENSUS inside the hull of the
+    other two, and every view that lies as much inside the hull of those three; the set with the most views
+    (then the most agreement). None when no three agree. (Every other view's hull is the intersection of all
+    their cones: two views that took distractors leave no view inside it, and step 5 had nothing to go on.)"""
+    import itertools
+
+    n, best = len(masks), None
+    for trio in itertools.combinations(range(n), 3):
+        only = [m if j in trio else None for j, m in enumerate(masks)]
+        inner = [agreement(masks[i], hull_region(only, cameras, i)) for i in trio]
+        if min(inner) < CONSENSUS:
+            continue
+        outer = {j: agreement(masks[j], hull_region(only, cameras, j)) for j in range(n) if j not in trio}
+        members = sorted(set(trio) | {j for j, a in outer.items() if a >= CONSENSUS})
+        key = (len(members), sum(inner) + sum(outer[j] for j in members if j in outer))
+        if best is None or key > best[0]:
+            best = (key, members)
+    return None if best is None else best[1]
+
+
+def _repair_by_consensus(images, masks, cameras, holes, score, regions, notes=None, names=None):
+    """Four or more views, some far outside the others' hull after step 5: the views outside the largest set
+    that agree with one another (``_consensus``) are searched for again inside that set's hull, and kept when
+    every view then agrees better. A hammer in the air, five views, two of whose silhouettes took brighter
+    neighbours (held-out seed 1250): every view lay wholly outside the hull of the other four. Returns
+    (masks, score, regions)."""
+    n = len(masks)
+    members = _consensus(masks, cameras)
+    if members is None or len(members) == n:
+        return masks, score, regions
+    only = [m if j in members else None for j, m in enumerate(masks)]
+    colours = _object_colours(images, masks, members)
+    trial = list(masks)
+    for h in (j for j in range(n) if j not in members):
+        region = hull_region(only, cameras, h)
+        redo = None if region is None else _segment_within(images[h], region, holes, colours)
+        if redo is not None:
+            trial[h] = redo
+    regions_t = [hull_region(trial, cameras, i) for i in range(n)]
+    score_t = [agreement(trial[i], regions_t[i]) for i in range(n)]
+    if min(score_t) <= min(score) + 0.05:
+        return masks, score, regions
+    if notes is not None:
+        label = names or list(range(n))
+        notes.append(f"views {', '.join(repr(label[j]) for j in range(n) if j not in members)}: their silhouettes "
+                     f"lay outside the visual hull of the views that agree with one another "
+                     f"({', '.join(repr(label[j]) for j in members)}) and were searched for again inside it (every "
+                     f"view now agrees to {min(score_t):.2f})")
+    return trial, score_t, regions_t
 
 
 # --- checks ------------------------------------------------------------------------------

@@ -600,6 +600,42 @@ def test_views_that_agree_are_left_alone_and_two_views_are_not_checked(three_vie
     assert not two[0].any()   # two views cannot tell which one is wrong
 
 
+@pytest.fixture(scope="module")
+def five_views():
+    from stages.sim.scene_suite import perturb_pose
+
+    views = orbit_views([10, 80, 150, 220, 290], [35, 20, 50, 30, 45], 0.35)
+    doc = scene_doc(COLOURS["grey"], OBJECTS[1], 3, views=views)
+    sc = scene_from_dict(doc)
+    rng = np.random.default_rng(5)
+    images, exact, cams = [], [], []
+    for name, T in sc.poses:
+        img, m = render_view(sc.solid, sc.camera, T, sc.render, rng)
+        images.append(img)
+        exact.append(m)
+        cams.append((sc.camera, perturb_pose(T, rng, 0.2, 0.002, sc.solid.centre, "rigid")))
+    return images, exact, cams
+
+
+def test_two_views_of_five_that_took_distractors_are_found_again_inside_the_hull_of_the_three_that_agree(five_views):
+    """Each view then lies outside the hull of the other four (two wrong cones cut it away): the one-view-at-a-time
+    search had nothing to go on, and the three that agree with one another are found first."""
+    from stages.segment import agree_across_views
+
+    images, exact, cams = five_views
+    h, w = exact[0].shape
+    masks = [m.copy() for m in exact]
+    for i, (x, y) in ((1, (w // 6, h // 5)), (3, (5 * w // 6, 4 * h // 5))):   # something else, off to a corner
+        masks[i] = np.zeros((h, w), bool)
+        cv2.circle(masks[i].view(np.uint8), (x, y), h // 10, 1, -1)
+    notes = []
+    got = agree_across_views(images, masks, cams, notes=notes, names=list("abcde"))
+    assert iou(got[1], exact[1]) > 0.94 and iou(got[3], exact[3]) > 0.94
+    assert all(iou(got[i], exact[i]) > 0.99 for i in (0, 2, 4))
+    assert any("views 'b', 'd': their silhouettes lay outside the visual hull of the views that agree" in n
+               for n in notes)
+
+
 def test_a_view_the_others_hull_falls_outside_of_is_left_alone(three_views):
     """The parts suite's seed 1194 (a hammer in the air, three views, segmented) ended in a traceback here: the
     other views' hull projected wholly outside one image, and the search inside it had no pixels."""
