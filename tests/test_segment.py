@@ -543,20 +543,24 @@ def test_old_flag_names_still_work_with_a_deprecation_warning(capture, tmp_path)
 
 # --- step 5: the views checked against each other through the cameras --------------------------
 
-@pytest.fixture(scope="module")
-def three_views():
+def _posed_views(doc, seed):
+    """(images, exact masks, [(Camera, world_from_camera)]) of a scene, each camera off by a real arm's error."""
     from stages.sim.scene_suite import perturb_pose
 
-    doc = scene_doc(COLOURS["grey"], OBJECTS[1], 3)
     sc = scene_from_dict(doc)
-    rng = np.random.default_rng(4)
+    rng = np.random.default_rng(seed)
     images, exact, cams = [], [], []
     for name, T in sc.poses:
         img, m = render_view(sc.solid, sc.camera, T, sc.render, rng)
         images.append(img)
         exact.append(m)
-        cams.append((sc.camera, perturb_pose(T, rng, 0.2, 0.002, sc.solid.centre, "rigid")))  # a real arm's error
+        cams.append((sc.camera, perturb_pose(T, rng, 0.2, 0.002, sc.solid.centre, "rigid")))
     return images, exact, cams
+
+
+@pytest.fixture(scope="module")
+def three_views():
+    return _posed_views(scene_doc(COLOURS["grey"], OBJECTS[1], 3), 4)
 
 
 def test_a_distractor_taken_for_the_object_is_found_again_inside_the_others_hull(three_views):
@@ -602,19 +606,8 @@ def test_views_that_agree_are_left_alone_and_two_views_are_not_checked(three_vie
 
 @pytest.fixture(scope="module")
 def five_views():
-    from stages.sim.scene_suite import perturb_pose
-
     views = orbit_views([10, 80, 150, 220, 290], [35, 20, 50, 30, 45], 0.35)
-    doc = scene_doc(COLOURS["grey"], OBJECTS[1], 3, views=views)
-    sc = scene_from_dict(doc)
-    rng = np.random.default_rng(5)
-    images, exact, cams = [], [], []
-    for name, T in sc.poses:
-        img, m = render_view(sc.solid, sc.camera, T, sc.render, rng)
-        images.append(img)
-        exact.append(m)
-        cams.append((sc.camera, perturb_pose(T, rng, 0.2, 0.002, sc.solid.centre, "rigid")))
-    return images, exact, cams
+    return _posed_views(scene_doc(COLOURS["grey"], OBJECTS[1], 3, views=views), 5)
 
 
 def test_two_views_of_five_that_took_distractors_are_found_again_inside_the_hull_of_the_three_that_agree(five_views):
