@@ -961,7 +961,7 @@ def _thin(best, masks, views, silhouettes, opt, refine_options, plane, tried, fi
     when it agrees within a quarter of the absolute margin of the best *before thinning* (so the steps cannot
     add up). Three views leave a stool's legs ambiguous: the search's six parts, two of them ghosts between
     the legs, met the silhouettes to 0.007 at union IoU 0.77 (held-out seed 1287, on a table, exact
-    silhouettes); thinned twice, the other parts took the ghosts' place, four parts at 0.009, IoU 0.96.
+    silhouettes); thinned twice, the other parts took the ghosts' place, four parts at 0.009, IoU 0.95.
     (``prune_parts`` drops parts without refining the rest, which then leave the ghosts' pixels bare.)"""
     e0 = best[1]
     while len(best[0]) >= 3:

@@ -59,6 +59,7 @@ the border, several large parts, size unlike the other views'), and
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import time
@@ -794,8 +795,6 @@ def _consensus(masks, cameras):
     other two, and every view that lies as much inside the hull of those three; the set with the most views
     (then the most agreement). None when no three agree. (Every other view's hull is the intersection of all
     their cones: two views that took distractors leave no view inside it, and step 5 had nothing to go on.)"""
-    import itertools
-
     n, best = len(masks), None
     for trio in itertools.combinations(range(n), 3):
         only = [m if j in trio else None for j, m in enumerate(masks)]
