@@ -975,7 +975,7 @@ def _thin(best, masks, views, silhouettes, opt, refine_options, plane, tried, fi
                                     tried, fields)
         for t, j in zip(tried[n:], order):
             t["dropped_disagreement"] = float(bare[j])
-        if len(Xn) >= len(X) or ek > e0 + 0.25 * opt.gain_abs:
+        if ek > e0 + 0.25 * opt.gain_abs:   # (the starts have a part fewer, and the pruning only drops more)
             return best
         best = (Xn, ek, bk)
     return best

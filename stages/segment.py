@@ -672,6 +672,13 @@ def agreement(mask, region):
     return float(np.count_nonzero(mask & region)) / n
 
 
+def view_agreements(masks, cameras):
+    """Each view's ``agreement`` with the projection of the other views' hull (``hull_region``): (the agreements
+    (V,), the regions (V,) of (H, W) bool or None)."""
+    regions = [hull_region(masks, cameras, i) for i in range(len(masks))]
+    return [agreement(m, r) for m, r in zip(masks, regions)], regions
+
+
 def _object_colours(images, masks, views):
     """The colour histogram of the object as ``views`` see it (their masked pixels)."""
     total = None
@@ -741,11 +748,7 @@ def agree_across_views(images, masks, cameras, holes="fill", notes=None, names=N
         return masks
     masks = [np.asarray(m, bool) for m in masks]
 
-    def scores(ms):
-        regions = [hull_region(ms, cameras, i) for i in range(n)]
-        return [agreement(ms[i], regions[i]) for i in range(n)], regions
-
-    score, regions = scores(masks)
+    score, regions = view_agreements(masks, cameras)
     for _ in range(n - 1):
         if min(score) >= AGREE:
             break
@@ -758,7 +761,7 @@ def agree_across_views(images, masks, cameras, holes="fill", notes=None, names=N
             if redo is None:
                 continue
             trial = masks[:h] + [redo] + masks[h + 1:]
-            s, r = scores(trial)
+            s, r = view_agreements(trial, cameras)
             if best is None or min(s) > min(best[1]):
                 best = (h, s, r, trial)
         if best is None or min(best[1]) <= min(score) + 0.05:
@@ -827,8 +830,7 @@ def _repair_by_consensus(images, masks, cameras, holes, score, regions, notes=No
         redo = None if region is None else _segment_within(images[h], region, holes, colours)
         if redo is not None:
             trial[h] = redo
-    regions_t = [hull_region(trial, cameras, i) for i in range(n)]
-    score_t = [agreement(trial[i], regions_t[i]) for i in range(n)]
+    score_t, regions_t = view_agreements(trial, cameras)
     if min(score_t) <= min(score) + 0.05:
         return masks, score, regions
     if notes is not None:
