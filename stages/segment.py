@@ -752,14 +752,14 @@ def agree_across_views(images, masks, cameras, holes="fill", notes=None, names=N
     for _ in range(n - 1):
         if min(score) >= AGREE:
             break
-        best = None
+        best, short = None, _short_views(masks, regions)
         for h in sorted(range(n), key=lambda i: score[i]):
-            if score[h] >= AGREE or regions[h] is None:
+            if (score[h] >= AGREE and h not in short) or regions[h] is None:
                 continue
             colours = _object_colours(images, masks, [j for j in range(n) if j != h and score[j] >= 0.5])
             redo = _segment_within(images[h], regions[h], holes, colours)
-            if redo is None:
-                continue
+            if redo is None or (h in short and agreement(masks[h], redo) < AGREE):
+                continue   # (a short view's own silhouette was the object: found again, it holds it)
             trial = masks[:h] + [redo] + masks[h + 1:]
             s, r = view_agreements(trial, cameras)
             if best is None or min(s) > min(best[1]):
@@ -767,7 +767,11 @@ def agree_across_views(images, masks, cameras, holes="fill", notes=None, names=N
         if best is None or min(best[1]) <= min(score) + 0.05:
             break
         h, score, regions, masks = best
-        if notes is not None:
+        if notes is not None and h in short:
+            notes.append(f"view {(names or list(range(n)))[h]!r}: its silhouette covered little of where the other "
+                         "views put the object (part of the object was taken for background) and was searched for "
+                         f"again there (every view now agrees to {min(score):.2f})")
+        elif notes is not None:
             notes.append(f"view {(names or list(range(n)))[h]!r}: its silhouette lay outside the other views' "
                          "visual hull (a distractor, or another object: several may be in view) and was searched "
                          f"for again inside it, so the object the other views agree on was taken (every view now "
@@ -788,6 +792,20 @@ def agree_across_views(images, masks, cameras, holes="fill", notes=None, names=N
                              "lay outside the other views' visual hull and was cut off")
             masks[i] = fill_holes(cut) if holes == "fill" else cut
     return masks
+
+
+SHORT = 0.65   # a silhouette covering under this fraction of the views' median cover of the others' hull is short
+
+
+def _short_views(masks, regions):
+    """The views whose silhouette covers less than SHORT x the views' median of the projection of the other
+    views' hull (``hull_region``): part of the object taken for background. Its small silhouette cuts every
+    other view's hull, and they, not it, then stick out of it (a stool on a table, five views, held-out seed
+    1391: one view kept half the stool, covering 0.21 of its region where the others covered 0.65-0.82, and
+    step 5 cut 7-12 % off three good views)."""
+    cover = [0.0 if r is None or not r.any() else float(np.count_nonzero(m & r)) / np.count_nonzero(r)
+             for m, r in zip(masks, regions)]
+    return {i for i, c in enumerate(cover) if regions[i] is not None and c < SHORT * float(np.median(cover))}
 
 
 CONSENSUS = 0.9   # three views agree with one another when each lies this much inside the hull of the other two

@@ -629,6 +629,22 @@ def test_two_views_of_five_that_took_distractors_are_found_again_inside_the_hull
                for n in notes)
 
 
+def test_a_view_that_lost_half_the_object_is_found_again_and_does_not_cut_the_good_views(five_views):
+    """Its small silhouette cuts the other views' hull, and they, not it, then stick out of it: step 5 had cut the
+    good views to fit it (a stool on a table, five views, held-out seed 1391: 7-12 % off three good views)."""
+    from stages.segment import agree_across_views
+
+    images, exact, cams = five_views
+    masks = [m.copy() for m in exact]
+    ys, xs = np.nonzero(exact[2])
+    masks[2][:, (xs.min() + xs.max()) // 2:] = False   # the right half taken for background
+    notes = []
+    got = agree_across_views(images, masks, cams, notes=notes, names=list("abcde"))
+    assert iou(masks[2], exact[2]) < 0.6 and iou(got[2], exact[2]) > 0.95
+    assert all(iou(got[i], exact[i]) > 0.99 for i in (0, 1, 3, 4))
+    assert any("view 'c': its silhouette covered little of where the other views put the object" in n for n in notes)
+
+
 def test_a_view_the_others_hull_falls_outside_of_is_left_alone(three_views):
     """The parts suite's seed 1194 (a hammer in the air, three views, segmented) ended in a traceback here: the
     other views' hull projected wholly outside one image, and the search inside it had no pixels."""
