@@ -515,8 +515,16 @@ class UnionResiduals:
         """(V, 6) the prior's sigma of every camera's turn (rad) and shift (normalised)."""
         return np.column_stack([np.repeat(self.rot_sigma[:, None], 3, 1), np.repeat(self.shift_sigma[:, None], 3, 1)])
 
-    def _outside(self, th, Rs, dRs, part, h, touch, ncols):
-        """The outline samples' distances outside their silhouettes (K V k,) pixels and their Jacobian.
+    def _outside_distances(self, touch):
+        """The outline samples' distances outside their silhouettes (K V k,) pixels, and the fields'
+        gradients there (K V k, 2)."""
+        D, G = np.zeros(len(self.vi_out)), np.zeros((len(self.vi_out), 2))
+        for field, rows in zip(self.fields, self.rows_out):
+            D[rows], G[rows] = field(touch[rows])
+        return D, G
+
+    def _outside_jacobian(self, th, Rs, dRs, part, h, D, G, ncols):
+        """The Jacobian (K V k, ncols) of the outside rows (``_outside_distances``, weighted).
 
         A sample is the touching point of its direction u on its part's outline; its Jacobian counts
         the point's motion along u only (dD = (grad D . u) dh, h its support), as the boundary points'
@@ -524,9 +532,6 @@ class UnionResiduals:
         neighbouring directions' dh, the rows were exact to 1-12 %, and the tuning seeds' union IoU
         0.016 lower: the touching points of a boxy part jump between directions at its corners.)"""
         vi, u = self.vi_out, self.u_out
-        D, G = np.zeros(len(vi)), np.zeros((len(vi), 2))
-        for field, rows in zip(self.fields, self.rows_out):
-            D[rows], G[rows] = field(touch[rows])
         J = np.zeros((len(vi), ncols))
         sel = np.flatnonzero((D > 0) & np.isfinite(h))
         if len(sel):
@@ -538,14 +543,25 @@ class UnionResiduals:
                 cols = 11 * self.K + 6 * vi[sel][:, None]
                 J[sel[:, None], cols + np.arange(3)] = gu * got[3]
                 J[sel[:, None], cols + 3 + np.arange(3)] = -gu * got[2][:, 8:11]
-        w = self.outside_w
-        return w * np.nan_to_num(D), w * np.nan_to_num(J, nan=0.0, posinf=0.0, neginf=0.0)
+        return self.outside_w * np.nan_to_num(J, nan=0.0, posinf=0.0, neginf=0.0)
 
     def __call__(self, theta, jac=False):
-        if self.cache[0] is not None and np.array_equal(self.cache[0], theta):
-            return (self.cache[1], self.cache[2]) if jac else self.cache[1]
+        """The residuals at ``theta`` (their Jacobian too with ``jac``: (r, J)). The Jacobian is worked out
+        only when asked for, from what the residuals left (``_jacobian``): least_squares asks for it at the
+        steps it takes, not at those it rejects, nor does the BIC's one evaluation."""
+        if self.cache[0] is None or not np.array_equal(self.cache[0], theta):
+            self.cache = (theta.copy(), *self._residuals(theta), None)
+        if not jac:
+            return self.cache[1]
+        if self.cache[3] is None:
+            self.cache = (*self.cache[:3], self._jacobian(self.cache[2]))
+        return self.cache[1], self.cache[3]
+
+    def _residuals(self, theta):
+        """(r, what ``_jacobian`` needs of this evaluation)."""
         th = theta[:11 * self.K].reshape(self.K, 11)
         n, K = self.n_data, self.K
+        cam = None
         if self.cams:
             cam = theta[11 * K:].reshape(-1, 6)
             self.P.set_corrections(cam[:, :3], cam[:, 3:])
@@ -568,34 +584,48 @@ class UnionResiduals:
         best_u, best_q, _ = nearest_directions(self.m, polys, self.u_poly, group=owner * V + self.vi_pts)
         got = self.P.support(self.vi_pts, best_u, th[owner], Rs[owner], dRs[owner],
                              h_start=np.einsum("ij,ij->i", best_u, best_q), camera_jac=self.cams)
-        hp, Jj = got[0], got[2]
-        r = self.f_pts * (np.einsum("ij,ij->i", best_u, self.m) - hp)
+        r = self.f_pts * (np.einsum("ij,ij->i", best_u, self.m) - got[0])
+        r = np.clip(np.nan_to_num(r, nan=1e6, posinf=1e6, neginf=-1e6), -1e6, 1e6)
+        D = G = None
+        if self.fields is not None:
+            D, G = self._outside_distances(touch)
+            r = np.concatenate([r, self.outside_w * np.nan_to_num(D)])
+        if self.cams:
+            r = np.concatenate([r, self._prior_weights() * cam.ravel()])
+        gaps = None
+        if self.plane is not None:  # no part below the table: a hinge on each part's gap
+            gaps = plane_gaps(th, Rs, dRs, self.plane)
+            r = np.concatenate([r, TABLE_HINGE * math.sqrt(n) * np.minimum(gaps[0], 0.0)])
+        return r, (th, Rs, dRs, part, h, touch, owner, got, D, G, gaps)
+
+    def _prior_weights(self):
+        """(6 V,) the pose prior's residual weight of every camera's turn and shift."""
+        return (self.prior_w[:, None] / self.sigmas()).ravel()
+
+    def _jacobian(self, state):
+        """The residuals' Jacobian from ``_residuals``' state of the same evaluation."""
+        th, Rs, dRs, part, h, touch, owner, got, D, G, gaps = state
+        n, K, V = self.n_data, self.K, len(self.points)
+        Jj = got[2]
         J = np.zeros((n, 11 * K + (6 * V if self.cams else 0)))
         J[np.arange(n)[:, None], 11 * owner[:, None] + np.arange(11)] = -self.f_pts[:, None] * Jj
-        r = np.clip(np.nan_to_num(r, nan=1e6, posinf=1e6, neginf=-1e6), -1e6, 1e6)
         if self.fields is not None:
-            r_out, J_out = self._outside(th, Rs, dRs, part, h, touch, J.shape[1])
-            r, J = np.concatenate([r, r_out]), np.vstack([J, J_out])
+            J = np.vstack([J, self._outside_jacobian(th, Rs, dRs, part, h, D, G, J.shape[1])])
         if self.cams:   # a camera's turn moves its outline (Jc); its shift moves it as the parts' opposite
             cols = 11 * K + 6 * self.vi_pts[:, None]
             J[np.arange(n)[:, None], cols + np.arange(3)] = -self.f_pts[:, None] * got[3]
             J[np.arange(n)[:, None], cols + 3 + np.arange(3)] = self.f_pts[:, None] * Jj[:, 8:11]
-            wts = (self.prior_w[:, None] / self.sigmas()).ravel()
-            r = np.concatenate([r, wts * cam.ravel()])
             Jp = np.zeros((6 * V, J.shape[1]))
-            Jp[np.arange(6 * V), 11 * K + np.arange(6 * V)] = wts
+            Jp[np.arange(6 * V), 11 * K + np.arange(6 * V)] = self._prior_weights()
             J = np.vstack([J, Jp])
-        if self.plane is not None:  # no part below the table: a hinge on each part's gap
+        if self.plane is not None:
             w = TABLE_HINGE * math.sqrt(n)
-            g, dg = plane_gaps(th, Rs, dRs, self.plane)
+            g, dg = gaps
             rows = np.zeros((K, J.shape[1]))
             for j in np.flatnonzero(g < 0):
                 rows[j, 11 * j:11 * j + 11] = w * dg[j]
-            r = np.concatenate([r, w * np.minimum(g, 0.0)])
             J = np.vstack([J, rows])
-        J = np.nan_to_num(J, nan=0.0, posinf=0.0, neginf=0.0)
-        self.cache = (theta.copy(), r, J)
-        return (r, J) if jac else r
+        return np.nan_to_num(J, nan=0.0, posinf=0.0, neginf=0.0)
 
 
 def refine_union(X0, silhouettes, options=None, refine_options=None, plane=None, evaluations=None, restart=0,
