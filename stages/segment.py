@@ -752,7 +752,7 @@ def agree_across_views(images, masks, cameras, holes="fill", notes=None, names=N
     for _ in range(n - 1):
         if min(score) >= AGREE:
             break
-        best, short = None, _short_views(masks, regions)
+        best, short = None, {i for i in _short_views(masks, regions) if score[i] >= AGREE}
         for h in sorted(range(n), key=lambda i: score[i]):
             if (score[h] >= AGREE and h not in short) or regions[h] is None:
                 continue
