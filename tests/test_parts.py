@@ -690,7 +690,7 @@ def test_the_unions_outside_rows_and_their_derivatives():
     r, J = model(off, jac=True)
     out = np.flatnonzero(r[n:] > 0.5) + n
     assert len(out) > 20
-    # the rows count a sample's motion along its direction only (UnionResiduals._outside): they follow the
+    # the rows count a sample's motion along its direction only (UnionResiduals._outside_jacobian): they follow the
     # differences in every column (correlation), and closely where the term matters, the bar drawn out or moved
     # along its length (a1, px: the samples at its ends move along their directions)
     for col in (0, 2, 8, 10, 11, 19):             # sizes and centres of both parts
@@ -705,6 +705,42 @@ def test_the_unions_outside_rows_and_their_derivatives():
         if col in (0, 8):
             assert np.median(fd[big] / J[out, col][big]) == pytest.approx(1.0, abs=0.2), col
             assert (np.sign(fd[big]) == np.sign(J[out, col][big])).all(), col
+
+
+def test_the_unions_jacobian_asked_after_its_residuals_is_the_one_asked_with_them():
+    """The Jacobian is worked out only when asked for (least_squares rejects steps, the BIC asks for residuals
+    alone), from what that evaluation of the residuals left: the same as asked at once, and worked out afresh
+    for a point evaluated again after another."""
+    from stages.geometry.silhouette_field import OutsideField
+    from stages.parts import UnionResiduals
+    from stages.refine import RefineOptions, prepare_view
+
+    sc, vs, masks = capture(L_shape())
+    sil = [prepare_view(m, v.camera, v.world_from_camera, v.name, RefineOptions()) for m, v in zip(masks, vs.views)]
+    fields = [OutsideField(m, v.camera) for m, v in zip(masks, vs.views)]
+    X = np.array([[0.075, 0.02, 0.02, 0.3, 0.3, 0, 0, 0, 0.0, 0, 0.02],
+                  [0.02, 0.02, 0.075, 0.3, 0.3, 0, 0, 0, 0.055, 0, 0.075]])
+    centre, scale = X[:, 8:11].mean(axis=0), 0.1
+    V = len(sil)
+
+    def model():
+        return UnionResiduals(sil, centre, scale, [sq.rotation(x) for x in X], fields=fields, plane=[0, 0, 1, 0.0],
+                              camera_sigma=(np.radians([0.2] * V), np.full(V, 0.001)))
+
+    th = np.r_[np.concatenate([np.r_[x[0:3] / scale, x[3:5], np.zeros(3), (x[8:11] - centre) / scale] for x in X]),
+               np.zeros(6 * V)]
+    off = th + np.random.default_rng(6).normal(0, 0.01, len(th))
+    r_at_once, J_at_once = model()(th, jac=True)
+    later = model()
+    r = later(th)
+    assert later.cache[3] is None                          # the residuals alone: no Jacobian worked out
+    r_again, J = later(th, jac=True)
+    assert r_again is r and np.array_equal(r, r_at_once) and np.array_equal(J, J_at_once)
+    later(off)
+    r_back, J_back = later(th, jac=True)                  # (warm-started from ``off``: Newton's last bits differ)
+    assert r_back == pytest.approx(r_at_once, rel=1e-9, abs=1e-9)
+    assert J_back == pytest.approx(J_at_once, rel=1e-7, abs=1e-7)
+    assert J.shape == (len(r), 22 + 6 * V) and np.count_nonzero(J[model().n_data:]) > 0
 
 
 def test_a_carved_cloud_of_one_point_gives_a_hull_without_nans():
