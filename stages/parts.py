@@ -193,6 +193,7 @@ def _occupancy(masks, views, lo, hi, voxels, plane, frame_cuts=False):
         uv[front] = v.camera.project(pc[front])
         uv[~np.isfinite(uv)] = -1.0   # past where the lens model holds: not in the frame
         H, W = m.shape
+        uv = np.clip(uv, -1.0, max(W, H) + 1.0)   # far out of the frame (just in front of the camera): still out
         iu, iv = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
         seen = front & (iu >= 0) & (iv >= 0) & (iu < W) & (iv < H)
         ok = np.zeros(len(grid), bool) if frame_cuts else ~seen

@@ -759,6 +759,24 @@ def test_a_carved_cloud_of_one_point_gives_a_hull_without_nans():
     assert np.isfinite(hull.size) and hull.size > 0 and np.isfinite(hull.origin).all()
 
 
+def test_a_hull_whose_box_reaches_a_camera_is_carved_without_warnings():
+    """Voxels just in front of a camera project far out of its frame (the confidence suite's two-view seed 608
+    printed "invalid value encountered in cast" from the pixels' rounding): they are out of it, quietly."""
+    import warnings
+
+    from stages.parts import _occupancy
+    from stages.sim import parts_suite as ps
+
+    cap = ps.parts_capture(0, "ideal", "mug", 3, "table")
+    views = cap.views.views
+    eye = views[0].world_from_camera[:3, 3]
+    lo, hi = np.minimum(eye, cap.scene.solid.centre) - 0.05, np.maximum(eye, cap.scene.solid.centre) + 0.05
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        occupied, _, size = _occupancy(cap.masks, views, lo, hi, 48, None)
+    assert occupied.any() and size > 0
+
+
 def test_the_most_needed_parts_are_kept_in_their_order():
     """A mug's two true parts and a small block hidden inside its body: the block is the part the silhouettes
     miss least, and the other two are kept as they were given."""
