@@ -740,9 +740,11 @@ def agree_across_views(images, masks, cameras, holes="fill", notes=None, names=N
     """Step 5: a silhouette the other views' cameras say cannot be the object (it lies
     outside the projection of their visual hull: a distractor taken for the object, or
     a blob merged with it) is searched for again inside that projection, and the new
-    one kept when it makes every view agree better; with four or more, views still far outside are searched
-    for again inside the hull of the views that agree with one another (``_repair_by_consensus``). Needs three
-    or more views and the cameras [(Camera, world_from_camera)]. Returns the masks; remarks go to ``notes``."""
+    one kept when it makes every view agree better; so is a silhouette that lies inside it but covers little of
+    it (``_short_views``: part of the object taken for background), when found again it holds the old one; with
+    four or more, views still far outside are searched for again inside the hull of the views that agree with
+    one another (``_repair_by_consensus``). Needs three or more views and the cameras [(Camera,
+    world_from_camera)]. Returns the masks; remarks go to ``notes``."""
     n = len(masks)
     if cameras is None or n < 3 or len(cameras) != n:
         return masks
