@@ -660,13 +660,10 @@ def test_the_unions_camera_columns_are_the_derivatives_of_its_residuals():
     assert np.count_nonzero(J[:n, 22:]) > 0
 
 
-def test_the_unions_outside_rows_and_their_derivatives():
-    """UnionResiduals with OutsideField: one row per outline sample (parts x views x directions), the pixels
-    it lies outside its view's silhouette; a part drawn out past the silhouette is charged for it, and the
-    rows' Jacobian (the sample moved along its direction by its support's change) follows central
-    differences."""
+def _l_union_on_its_silhouettes():
+    """The L's silhouettes (refinement form), their outside fields, and two boxes near its bars with the
+    union's normalisation: (silhouettes, fields, (2, 11) parts, centre (3,), scale)."""
     from stages.geometry.silhouette_field import OutsideField
-    from stages.parts import UnionResiduals
     from stages.refine import RefineOptions, prepare_view
 
     sc, vs, masks = capture(L_shape())
@@ -674,7 +671,17 @@ def test_the_unions_outside_rows_and_their_derivatives():
     fields = [OutsideField(m, v.camera) for m, v in zip(masks, vs.views)]
     X = np.array([[0.075, 0.02, 0.02, 0.3, 0.3, 0, 0, 0, 0.0, 0, 0.02],
                   [0.02, 0.02, 0.075, 0.3, 0.3, 0, 0, 0, 0.055, 0, 0.075]])
-    centre, scale = X[:, 8:11].mean(axis=0), 0.1
+    return sil, fields, X, X[:, 8:11].mean(axis=0), 0.1
+
+
+def test_the_unions_outside_rows_and_their_derivatives():
+    """UnionResiduals with OutsideField: one row per outline sample (parts x views x directions), the pixels
+    it lies outside its view's silhouette; a part drawn out past the silhouette is charged for it, and the
+    rows' Jacobian (the sample moved along its direction by its support's change) follows central
+    differences."""
+    from stages.parts import UnionResiduals
+
+    sil, fields, X, centre, scale = _l_union_on_its_silhouettes()
     model = UnionResiduals(sil, centre, scale, [sq.rotation(x) for x in X], fields=fields)
     th = np.concatenate([np.r_[x[0:3] / scale, x[3:5], np.zeros(3), (x[8:11] - centre) / scale] for x in X])
     n, m = model.n_data, 2 * len(sil) * model.k
@@ -711,16 +718,9 @@ def test_the_unions_jacobian_asked_after_its_residuals_is_the_one_asked_with_the
     """The Jacobian is worked out only when asked for (least_squares rejects steps, the BIC asks for residuals
     alone), from what that evaluation of the residuals left: the same as asked at once, and worked out afresh
     for a point evaluated again after another."""
-    from stages.geometry.silhouette_field import OutsideField
     from stages.parts import UnionResiduals
-    from stages.refine import RefineOptions, prepare_view
 
-    sc, vs, masks = capture(L_shape())
-    sil = [prepare_view(m, v.camera, v.world_from_camera, v.name, RefineOptions()) for m, v in zip(masks, vs.views)]
-    fields = [OutsideField(m, v.camera) for m, v in zip(masks, vs.views)]
-    X = np.array([[0.075, 0.02, 0.02, 0.3, 0.3, 0, 0, 0, 0.0, 0, 0.02],
-                  [0.02, 0.02, 0.075, 0.3, 0.3, 0, 0, 0, 0.055, 0, 0.075]])
-    centre, scale = X[:, 8:11].mean(axis=0), 0.1
+    sil, fields, X, centre, scale = _l_union_on_its_silhouettes()
     V = len(sil)
 
     def model():

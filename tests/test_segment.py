@@ -640,7 +640,7 @@ def test_a_view_that_lost_half_the_object_is_found_again_and_does_not_cut_the_go
     masks[2][:, (xs.min() + xs.max()) // 2:] = False   # the right half taken for background
     notes = []
     got = agree_across_views(images, masks, cams, notes=notes, names=list("abcde"))
-    assert iou(masks[2], exact[2]) < 0.6 and iou(got[2], exact[2]) > 0.95
+    assert iou(masks[2], exact[2]) < 0.6 and iou(got[2], exact[2]) > 0.99   # measured 0.996
     assert all(iou(got[i], exact[i]) > 0.99 for i in (0, 1, 3, 4))
     assert any("view 'c': its silhouette covered little of where the other views put the object" in n for n in notes)
 
