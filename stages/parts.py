@@ -490,6 +490,7 @@ class UnionResiduals:
             self.rot_sigma = np.asarray(camera_sigma[0], float)
             self.shift_sigma = np.asarray(camera_sigma[1], float) / scale
             self.prior_w = prior_px * np.sqrt([max(len(v.points), 1) for v in views])
+            self.prior_rows_w = (self.prior_w[:, None] / self.sigmas()).ravel()   # (6 V,) each turn's and shift's
         self.k = k
         self.R0s = R0s
         self.K = len(R0s)
@@ -592,16 +593,12 @@ class UnionResiduals:
             D, G = self._outside_distances(touch)
             r = np.concatenate([r, self.outside_w * np.nan_to_num(D)])
         if self.cams:
-            r = np.concatenate([r, self._prior_weights() * cam.ravel()])
+            r = np.concatenate([r, self.prior_rows_w * cam.ravel()])
         gaps = None
         if self.plane is not None:  # no part below the table: a hinge on each part's gap
             gaps = plane_gaps(th, Rs, dRs, self.plane)
             r = np.concatenate([r, TABLE_HINGE * math.sqrt(n) * np.minimum(gaps[0], 0.0)])
         return r, (th, Rs, dRs, part, h, touch, owner, got, D, G, gaps)
-
-    def _prior_weights(self):
-        """(6 V,) the pose prior's residual weight of every camera's turn and shift."""
-        return (self.prior_w[:, None] / self.sigmas()).ravel()
 
     def _jacobian(self, state):
         """The residuals' Jacobian from ``_residuals``' state of the same evaluation."""
@@ -617,7 +614,7 @@ class UnionResiduals:
             J[np.arange(n)[:, None], cols + np.arange(3)] = -self.f_pts[:, None] * got[3]
             J[np.arange(n)[:, None], cols + 3 + np.arange(3)] = self.f_pts[:, None] * Jj[:, 8:11]
             Jp = np.zeros((6 * V, J.shape[1]))
-            Jp[np.arange(6 * V), 11 * K + np.arange(6 * V)] = self._prior_weights()
+            Jp[np.arange(6 * V), 11 * K + np.arange(6 * V)] = self.prior_rows_w
             J = np.vstack([J, Jp])
         if self.plane is not None:
             w = TABLE_HINGE * math.sqrt(n)
