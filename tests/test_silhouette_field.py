@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from stages.geometry.camera_model import simple_camera
-from stages.geometry.silhouette_field import OutsideField
+from stages.geometry.silhouette_field import OutsideField, grid_cells_inside
 
 
 @pytest.fixture(scope="module")
@@ -45,3 +45,22 @@ def test_an_empty_silhouette_costs_nothing():
     cam = simple_camera(320, 240, 50)
     d, g = OutsideField(np.zeros((240, 320), bool), cam)(np.array([[0.0, 0.0], [0.2, 0.1]]))
     assert not d.any() and not g.any()
+
+
+@pytest.mark.parametrize("skew", [0.0, 3.5])
+def test_the_grids_cells_are_inside_where_the_camera_model_projects_them_on_the_mask(skew):
+    # OpenCV's undistortion map against the camera model's own projection of every cell, a distorted lens
+    cam = simple_camera(1280, 960, 50, [-0.12, 0.03, 0.0008, -0.0004, 0.002])
+    cam = type(cam)(cam.width, cam.height, cam.K + np.array([[0.0, skew, 0.0], [0, 0, 0], [0, 0, 0]]), cam.dist)
+    v, u = np.mgrid[0:960, 0:1280]
+    mask = ((u - 900.0) ** 2 / 2.0 + (v - 250.0) ** 2 <= 180.0 ** 2) | ((abs(u - 300) < 40) & (v > 500))
+    step, origin, size = 1.0 / cam.focal, np.array([-0.75, -0.6]), (1500, 1150)
+    got = grid_cells_inside(mask, cam, origin, step, size)
+    gx, gy = np.meshgrid(origin[0] + step * np.arange(size[0]), origin[1] + step * np.arange(size[1]))
+    px = np.rint(cam.normalized_to_pixels(np.column_stack([gx.ravel(), gy.ravel()]))).astype(int)
+    ok = (px[:, 0] >= 0) & (px[:, 0] < 1280) & (px[:, 1] >= 0) & (px[:, 1] < 960)
+    want = np.zeros(len(px), bool)
+    want[ok] = mask[px[ok, 1], px[ok, 0]]
+    want = want.reshape(size[1], size[0])
+    assert 0.05 < want.mean() < 0.5 and 0.5 < ok.mean() < 0.95   # the grid reaches past the image's edges too
+    assert np.array_equal(got, want)
