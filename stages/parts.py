@@ -62,9 +62,9 @@ from stages.geometry import superquadric as sq
 from stages.geometry.outline import in_front
 from stages.geometry.poses import apply, invert
 from stages.geometry.rasterize import fill_polygons
-from stages.geometry.silhouette_field import OutsideField
+from stages.geometry.silhouette_field import OutsideField, OutsideFields
 from stages.refine import (Projector, corrected_pose, correction_record, directions, nearest_directions,
-                           outline_distances, outline_polygon, plane_gaps, robust_loss)
+                           outline_polygon, plane_gaps, robust_loss, union_line_distances)
 from stages.stage_options import option
 
 log = logging.getLogger("shapesil")
@@ -479,10 +479,10 @@ class UnionResiduals:
                  outside_w=1.0):
         self.P = Projector(views, centre, scale)
         # the other way: each part's outline samples outside their view's silhouette (OutsideField), in pixels
-        self.fields, self.outside_w = fields, float(outside_w)
+        self.fields = fields if fields is None or isinstance(fields, OutsideFields) else OutsideFields(fields)
+        self.outside_w = float(outside_w)
         self.vi_out = np.tile(np.repeat(np.arange(len(views)), k), len(R0s))   # each outline sample's view
         self.u_out = np.tile(directions(k), (len(views) * len(R0s), 1))       # ... and its direction
-        self.rows_out = [self.vi_out == i for i in range(len(views))] if fields is not None else []
         # each camera's small turn (rad, its own frame) and shift (normalised) after the K blocks, with a
         # Gaussian prior: a correction of one sigma costs as much as prior_px at every boundary point of its view
         self.cams = camera_sigma is not None
@@ -499,6 +499,8 @@ class UnionResiduals:
         self.vi_poly = np.repeat(np.arange(len(views)), k)
         self.points = [v.points for v in views]
         self.vi_pts = np.concatenate([np.full(len(p), i) for i, p in enumerate(self.points)])
+        ends = np.cumsum([0] + [len(p) for p in self.points])
+        self.view_rows = [slice(int(a), int(b)) for a, b in zip(ends[:-1], ends[1:])]   # each view's points in m
         self.m = np.concatenate(self.points)
         self.f_pts = self.P.focal[self.vi_pts]
         self.n_data = len(self.m)
@@ -520,10 +522,7 @@ class UnionResiduals:
     def _outside_distances(self, touch):
         """The outline samples' distances outside their silhouettes (K V k,) pixels, and the fields'
         gradients there (K V k, 2)."""
-        D, G = np.zeros(len(self.vi_out)), np.zeros((len(self.vi_out), 2))
-        for field, rows in zip(self.fields, self.rows_out):
-            D[rows], G[rows] = field(touch[rows])
-        return D, G
+        return self.fields(touch, self.vi_out)
 
     def _outside_jacobian(self, th, Rs, dRs, part, h, D, G, ncols):
         """The Jacobian (K V k, ncols) of the outside rows (``_outside_distances``, weighted).
@@ -580,10 +579,10 @@ class UnionResiduals:
         # parts compared by their outlines' edge lines, the nearest point found on the nearest part's only)
         V = len(self.points)
         polys = touch.reshape(K * V, self.k, 2)
-        outline = np.repeat(np.arange(K), n) * V + np.tile(self.vi_pts, K)     # part j, view i: j V + i
-        d = outline_distances(np.tile(self.m, (K, 1)), polys, self.u_poly, group=outline).reshape(K, n)
+        d, edge = union_line_distances(self.m, self.view_rows, polys.reshape(K, V, self.k, 2), self.u_poly)
         owner = np.argmin(np.where(np.isnan(d), np.inf, d), axis=0)
-        best_u, best_q, _ = nearest_directions(self.m, polys, self.u_poly, group=owner * V + self.vi_pts)
+        best_u, best_q, _ = nearest_directions(self.m, polys, self.u_poly, hint=edge[owner, np.arange(n)], window=2,
+                                               group=owner * V + self.vi_pts)
         got = self.P.support(self.vi_pts, best_u, th[owner], Rs[owner], dRs[owner],
                              h_start=np.einsum("ij,ij->i", best_u, best_q), camera_jac=self.cams)
         r = self.f_pts * (np.einsum("ij,ij->i", best_u, self.m) - got[0])
@@ -1281,8 +1280,8 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
     # the outside charge keeps parts from reaching along the ghosts a concave hull leaves; a convex hull opened by
     # the misfit or the unexplained share has none, and there it let a grown part absorb pose error (a box under
     # 0.5 deg of pose error, the confidence suite's seed 600: two parts, IoU 0.873; without it one, 0.932)
-    fields = ([OutsideField(m, v.camera) for m, v in zip(masks, views)] if opt.outside > 0 and not e1_opened
-              else None)
+    fields = (OutsideFields([OutsideField(m, v.camera) for m, v in zip(masks, views)])
+              if opt.outside > 0 and not e1_opened else None)
     max_k = forced or opt.max_parts
     # forced: every piece may be cut (a fill fraction is never above 1.01); auto: only the least convex
     partitions = HullPartitions(hull, max_k, 1.01 if forced else opt.split_convexity, 0 if forced else EXTRA_PIECES)

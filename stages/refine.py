@@ -536,15 +536,27 @@ def _line_distances(points, a, normal, g=None):
     return lines
 
 
-def outline_distances(points, poly, u_poly, group=None):
-    """(P,) the signed distance of each point to its convex outline (``nearest_directions``' arguments) as
-    the largest of its distances to the edges' lines: exact inside and where the nearest point is on an
-    edge, within 1 % of it beside a vertex (48 directions: neighbouring edges' normals 15 deg apart at most);
-    NaN where the outline is lost. What ``parts.UnionResiduals`` asks of every part to find the one nearest
-    each point, before the exact nearest point on that part's outline only."""
-    a = poly if poly.ndim == 3 else poly[None]
-    _, _, normal = _edges(a, u_poly)
-    return _line_distances(points, a, normal, None if group is None else np.asarray(group)).max(axis=1)
+def union_line_distances(points, view_rows, polys, u_poly):
+    """Each boundary point's signed distance to each of several convex outlines of its view, as the largest of
+    its distances to the outline's edge lines: exact inside and where the nearest point is on an edge, within
+    1 % of it beside a vertex (48 directions: neighbouring edges' normals 15 deg apart at most); NaN where the
+    outline is lost. What ``parts.UnionResiduals`` asks of every part to find the one nearest each point, before
+    the exact nearest point on that part's outline only (``nearest_directions``, from the edge found here).
+
+    points (P, 2), the views' points one after another (``view_rows``: each view's slice of them); polys
+    (K, V, k, 2): outline j in view i, its vertices' directions ``u_poly``. Returns (K, P) distances and (K, P)
+    the edges attaining them (``nearest_directions``' ``hint``, window 2). One product a view for all K outlines."""
+    K, V, k, _ = polys.shape
+    _, _, normal = _edges(polys.reshape(K * V, k, 2), u_poly)
+    normal = normal.reshape(K, V, k, 2)
+    offset = np.einsum("gvkj,gvkj->gvk", polys, normal)
+    dist, edge = np.empty((K, len(points))), np.empty((K, len(points)), dtype=np.intp)
+    for i, rows in enumerate(view_rows):
+        lines = (points[rows] @ normal[:, i].reshape(K * k, 2).T - offset[:, i].reshape(K * k)).reshape(-1, K, k)
+        best = lines.argmax(axis=2)
+        edge[:, rows] = best.T
+        dist[:, rows] = np.take_along_axis(lines, best[..., None], axis=2)[..., 0].T
+    return dist, edge
 
 
 def _finite(r, limit=1e6):

@@ -14,11 +14,11 @@ from stages.refine import (
     crack_points,
     directions,
     nearest_directions,
-    outline_distances,
     outline_polygon,
     prepare_view,
     refine,
     support_with_grad,
+    union_line_distances,
     view_agreement,
 )
 from stages.sim.scene_suite import hardware_like, thesis_table1
@@ -129,16 +129,32 @@ def test_nearest_directions_find_the_nearest_edge_of_any_convex_outline():
     back[order] = q
     for g, (poly, p) in enumerate(zip(polys, pts)):
         assert np.allclose(back[G == g], nearest_directions(p, poly, u_poly)[1], rtol=0, atol=1e-14)
-    # the union's cheaper comparison of parts: the largest of a point's distances to its outline's edge lines,
-    # the exact signed distance inside and within 1 % of it outside (beside a vertex)
-    d_line = outline_distances(P, np.stack(polys), u_poly, group=G)
-    inside = np.array([cv2.pointPolygonTest(polys[g].astype(np.float32)[:, None], tuple(map(float, p)), False) > 0
-                       for g, p in zip(G, P)])
-    exact = np.linalg.norm(P - np.concatenate([_segments_nearest(p, poly) for poly, p in zip(polys, pts)]), axis=1)
-    exact = np.where(inside, -exact, exact)
-    assert inside.sum() > 500 and (~inside).sum() > 500
-    assert np.abs(d_line - exact)[inside].max() < 1e-12
-    assert np.all(d_line[~inside] <= exact[~inside] + 1e-12) and np.all(d_line[~inside] >= 0.99 * exact[~inside])
+    # the union's cheaper comparison of parts: the largest of a point's distances to an outline's edge lines, the
+    # exact signed distance inside and within 1 % of it outside (beside a vertex); the 12 outlines as 3 parts seen
+    # in 4 views, each view's points (those made about its 3 outlines) measured against all 3 of its outlines
+    K, V = 3, 4
+    view_pts = [np.concatenate([pts[j * V + i] for j in range(K)]) for i in range(V)]
+    ends = np.cumsum([0] + [len(p) for p in view_pts])
+    rows = [slice(a, b) for a, b in zip(ends[:-1], ends[1:])]
+    P = np.concatenate(view_pts)
+    d_line, edge = union_line_distances(P, rows, np.stack(polys).reshape(K, V, -1, 2), u_poly)
+    assert d_line.shape == edge.shape == (K, len(P))
+    n_in = n_out = 0
+    for j in range(K):
+        for i in range(V):
+            poly, p = polys[j * V + i], P[rows[i]]
+            inside = np.array([cv2.pointPolygonTest(poly.astype(np.float32)[:, None], tuple(map(float, q)), False) > 0
+                               for q in p])
+            exact = np.linalg.norm(p - _segments_nearest(p, poly), axis=1)
+            exact = np.where(inside, -exact, exact)
+            d = d_line[j, rows[i]]
+            assert np.abs(d - exact)[inside].max(initial=0.0) < 1e-12
+            assert np.all(d[~inside] <= exact[~inside] + 1e-12) and np.all(d[~inside] >= 0.99 * exact[~inside])
+            n_in, n_out = n_in + inside.sum(), n_out + (~inside).sum()
+            # the edge it returns is the hint that finds the nearest point the search over every edge finds
+            hinted = nearest_directions(p, poly, u_poly, hint=edge[j, rows[i]], window=2)
+            assert all(np.array_equal(a, b) for a, b in zip(hinted, nearest_directions(p, poly, u_poly)))
+    assert n_in > 500 and n_out > 5000
 
 
 def test_the_support_of_several_superquadrics_at_once_is_each_ones():

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from stages.geometry.camera_model import simple_camera
-from stages.geometry.silhouette_field import OutsideField, grid_cells_inside
+from stages.geometry.silhouette_field import OutsideField, OutsideFields, grid_cells_inside
 
 
 @pytest.fixture(scope="module")
@@ -64,3 +64,19 @@ def test_the_grids_cells_are_inside_where_the_camera_model_projects_them_on_the_
     want = want.reshape(size[1], size[0])
     assert 0.05 < want.mean() < 0.5 and 0.5 < ok.mean() < 0.95   # the grid reaches past the image's edges too
     assert np.array_equal(got, want)
+
+
+def test_several_views_fields_sampled_at_once_give_each_fields_numbers(disc):
+    cam, mask, field = disc
+    ring = np.zeros_like(mask)
+    ring[600:700, 100:400] = True
+    fields = [field, OutsideField(ring, cam), OutsideField(np.zeros_like(mask), cam)]   # the last one empty
+    rng = np.random.default_rng(4)
+    q = np.vstack([cam.pixels_to_normalized(rng.uniform([-400, -300], [1700, 1300], (600, 2))),
+                   [[np.nan, 0.0], [0.0, np.inf]], rng.normal(0, 40, (20, 2))])   # lost samples, far past the grids
+    which = rng.integers(0, 3, len(q))
+    d, g = OutsideFields(fields)(q, which)
+    for i, f in enumerate(fields):
+        di, gi = f(q[which == i])
+        assert np.array_equal(d[which == i], di) and np.array_equal(g[which == i], gi)
+    assert (d[which == 0] > 0).sum() > 100 and (d[which == 1] > 0).sum() > 100 and not d[which == 2].any()

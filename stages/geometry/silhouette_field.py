@@ -68,6 +68,52 @@ class OutsideField:
         return d, g * self.f
 
 
+class OutsideFields:
+    """Several views' ``OutsideField`` sampled in one call: ``self(q, which)`` gives what field ``which[i]``
+    gives at ``q[i]``, the same numbers. The union refinement samples every view's outline at every evaluation,
+    a few hundred points, where a call a view cost more than the sampling (its grids are kept here, in one
+    array; the fields themselves are not)."""
+
+    def __init__(self, fields):
+        self.n = len(fields)
+        self.empty = np.array([f.empty for f in fields])
+        shapes = np.array([f.D.shape if not f.empty else (1, 1) for f in fields])
+        self.ny, self.nx = shapes[:, 0], shapes[:, 1]
+        self.start = np.concatenate([[0], np.cumsum(self.ny * self.nx)[:-1]])
+        self.origin = np.array([f.origin if not f.empty else (0.0, 0.0) for f in fields], float).reshape(-1, 2)
+        self.step = np.array([f.step for f in fields])
+        self.f = np.array([f.f for f in fields])
+        self.grid = np.concatenate([f._stack.reshape(-1, 3) if not f.empty else np.zeros((1, 3)) for f in fields]) \
+            if fields else np.zeros((0, 3))
+
+    def __call__(self, q, which):
+        """(distance (N,) pixels, gradient (N, 2) pixels per normalized unit) at (N, 2) normalized points,
+        point i in the view of field ``which[i]`` (N,); as ``OutsideField.__call__``."""
+        q = np.asarray(q, float).reshape(-1, 2)
+        w = np.asarray(which)
+        good = np.isfinite(q).all(axis=1) & ~self.empty[w]
+        c = np.where(good[:, None], (q - self.origin[w]) / self.step[w][:, None], 0.0)
+        nx, ny = self.nx[w], self.ny[w]
+        cc = np.column_stack([np.clip(c[:, 0], 0, nx - 1), np.clip(c[:, 1], 0, ny - 1)])
+        beyond = c - cc
+        x0 = np.clip(np.floor(cc[:, 0]).astype(int), 0, np.maximum(nx - 2, 0))
+        y0 = np.clip(np.floor(cc[:, 1]).astype(int), 0, np.maximum(ny - 2, 0))
+        x1, y1 = np.minimum(x0 + 1, nx - 1), np.minimum(y0 + 1, ny - 1)
+        fx, fy = (cc[:, 0] - x0)[:, None], (cc[:, 1] - y0)[:, None]
+        row0, row1 = self.start[w] + y0 * nx, self.start[w] + y1 * nx
+        g = self.grid
+        both = (g[row0 + x0] * (1 - fx) * (1 - fy) + g[row0 + x1] * fx * (1 - fy)
+                + g[row1 + x0] * (1 - fx) * fy + g[row1 + x1] * fx * fy)
+        d, grad = both[:, 0], both[:, 1:]
+        out = np.linalg.norm(beyond, axis=1)
+        far = out > 0
+        d[far] += out[far]
+        grad[far] = beyond[far] / out[far, None]
+        d[~good] = 0.0
+        grad[~good] = 0.0
+        return d, grad * self.f[w][:, None]
+
+
 def grid_cells_inside(mask, camera, origin, step, size):
     """(ny, nx) bool: whether the cell centres origin + step (i, j) (undistorted normalized plane, ``size`` =
     (nx, ny)) fall, through ``camera``'s lens and intrinsics, on a pixel of ``mask`` (H, W) bool (the nearest
