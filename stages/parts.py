@@ -1008,15 +1008,46 @@ def _thin(best, masks, views, silhouettes, opt, refine_options, plane, tried, fi
     return best
 
 
+# a part whose cross-section ended this near a diamond (e2 -> 2; the union's bound is _E_MAX) may be a square turned
+# by 45 deg: the one-part refinement's classic wrong minimum (refine._retry_candidates, from e2 > 1.2) is a union's
+# part's too. A stool from three views in the air (spent seed 1351, exact silhouettes): its seat ended a diamond at
+# the bound, 40 % too wide, the silhouettes disagreeing by 0.022 and union IoU 0.69; its seat turned, 0.006 and 0.88
+DIAMOND_E2 = 1.5
+DIAMOND_TRIES = 2
+
+
+def _turn_diamonds(best, masks, views, silhouettes, opt, refine_options, plane, tried, fields):
+    """The best's diamonds (parts with e2 > DIAMOND_E2), largest first, at most DIAMOND_TRIES: each turned by 45 deg
+    into its square (``sq.square_diamond_dual``), the union refined again from there and weighed by the rule against
+    the best (the same parts agreeing better, or fewer as well). Returns the best."""
+    turned = set()
+    for _ in range(DIAMOND_TRIES):
+        X = best[0]
+        left = [j for j in np.flatnonzero(X[:, 4] > DIAMOND_E2) if X[j].tobytes() not in turned]
+        if len(X) < 2 or not left:
+            return best
+        j = max(left, key=lambda i: sq.volume_of(X[i]))
+        turned.add(X[j].tobytes())
+        a, e, R = sq.square_diamond_dual(X[j, 0:3], X[j, 3:5], sq.rotation(X[j]))
+        X0 = X.copy()
+        X0[j] = sq.from_pose(a, e, R, X[j, 8:11])
+        ek, _, Xn, bk = _best_start([("diamond turned", X0)], len(X0), masks, views, silhouettes, opt, refine_options,
+                                    plane, None, tried, fields)
+        best = rule_step(best, (Xn, ek, bk), opt, None, 0, fewer_slack=0.25 * opt.gain_abs)[0]
+    return best
+
+
 def _after_search(best, partitions, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields,
                   camera_sigma):
     """Auto, after the search over K: the over-cut where a cut jumped (``_over_cut``), then parts grown where the
-    views show them (``_seen_grow``), then the best thinned (``_thin``). Returns the best."""
+    views show them (``_seen_grow``), then the best thinned (``_thin``) and its diamonds turned (``_turn_diamonds``).
+    Returns the best."""
     if partitions.jumped and best[1] >= opt.gain_abs:
         best = _over_cut(partitions, best, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields,
                          camera_sigma)
     best = _seen_grow(best, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields)
-    return _thin(best, masks, views, silhouettes, opt, refine_options, plane, tried, fields)
+    best = _thin(best, masks, views, silhouettes, opt, refine_options, plane, tried, fields)
+    return _turn_diamonds(best, masks, views, silhouettes, opt, refine_options, plane, tried, fields)
 
 
 def _candidate(X0, masks, views, silhouettes, opt, refine_options, plane, prune, fields=None):

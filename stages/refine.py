@@ -898,11 +898,8 @@ def _retry_candidates(x_best, x0, opt, plane=None):
                         x_best[8:11] - x0[8:11]))
     R, a, e = sq.rotation(x_best), x_best[0:3].copy(), x_best[3:5].copy()
     if e[1] > 1.2:
-        from stages.geometry.poses import rot_z
-
-        k = (1 / math.sqrt(2)) ** (e[1] - 1)
-        m = 0.5 * (a[0] + a[1]) * k
-        out.append(("e2 dual: turned 45 deg", R @ rot_z(math.pi / 4), np.array([m, m, a[2]]), np.array([e[0], 2 - e[1]])))
+        ad, ed, Rd = sq.square_diamond_dual(a, e, R)
+        out.append(("e2 dual: turned 45 deg", Rd, ad, ed))
     R0 = sq.rotation(x0)
     for perm in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
         for ee in ((0.1, 0.1), (1.0, 1.0)):

@@ -950,3 +950,20 @@ def test_a_convex_hull_is_judged_through_the_cameras_its_one_part_corrected(monk
                         lambda *a, **k: original(*a, **{**k, "one_part_poses": None}))
     r = reconstruct_viewset(cap.views, ReconstructOptions(), masks=masks)
     assert r.parts_info["one_part_disagreement"] > PartsOptions().misfit and len(r.parts) == 2
+
+
+def test_a_stools_seat_that_ended_a_diamond_is_turned_into_its_square():
+    """A stool in the air from three views, exact silhouettes (the suite's seed 1351, spent): its seat ended a
+    diamond (e2 at the union's bound, 1.9), 40 % too wide, with two of its legs floating beside it: the
+    silhouettes disagreed by 0.022, union IoU 0.686. The seat turned by 45 deg into its square and the union
+    refined again: 0.0063, union IoU 0.882 measured."""
+    from stages.sim import parts_suite as ps
+
+    cap = ps.parts_capture(1351, "ideal", "stool", 3, "air")
+    res = reconstruct_viewset(cap.views, ReconstructOptions(support_plane=cap.support_plane), masks=cap.masks)
+    turned = [t for t in res.parts_info["tried"] if t.get("start") == "diamond turned"]
+    assert len(turned) == 1 and turned[0]["disagreement"] < 0.007
+    assert len(res.parts) == cap.doc["suite"]["parts"] == 4 and np.all(res.parts[:, 4] < 1.5)
+    lo = cap.scene.solid.mesh(24)[0].min(axis=0) - 0.02
+    hi = cap.scene.solid.mesh(24)[0].max(axis=0) + 0.02
+    assert union_iou(res.parts, cap.scene.solid, lo, hi) > 0.87

@@ -21,7 +21,7 @@ import numpy as np
 from scipy.special import betaln
 
 from stages.errors import ShapesilError
-from stages.geometry.poses import make_transform, matrix_to_zyz, zyz_to_matrix
+from stages.geometry.poses import make_transform, matrix_to_zyz, rot_z, zyz_to_matrix
 
 PARAM_NAMES = ("a1", "a2", "a3", "e1", "e2", "phi", "theta", "psi", "px", "py", "pz")
 
@@ -58,6 +58,16 @@ def from_pose(a, e, R, t):
     """Parameter vector from sizes (3,), exponents (2,), a rotation (3, 3) and centre (3,)."""
     phi, theta, psi = matrix_to_zyz(R)
     return np.array([*a, *e, phi, theta, psi, *t], dtype=float)
+
+
+def square_diamond_dual(a, e, R):
+    """(sizes (3,), exponents (2,), rotation (3, 3)) of the superquadric turned 45 deg about its z axis
+    with the dual cross-section: a diamond (e2 near 2) is a square (e2 near 0) so turned, its side the
+    diamond's mean half-width scaled by (1 / sqrt 2)^(e2 - 1). The classic wrong minimum of a box fitted
+    to silhouettes is its diamond; the refinements start again from this."""
+    a, e = np.asarray(a, float), np.asarray(e, float)
+    m = 0.5 * (a[0] + a[1]) * (1 / math.sqrt(2)) ** (e[1] - 1)
+    return np.array([m, m, a[2]]), np.array([e[0], 2 - e[1]]), np.asarray(R, float) @ rot_z(math.pi / 4)
 
 
 def to_local(x, points):
