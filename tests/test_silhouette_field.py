@@ -80,3 +80,15 @@ def test_several_views_fields_sampled_at_once_give_each_fields_numbers(disc):
         di, gi = f(q[which == i])
         assert np.array_equal(d[which == i], di) and np.array_equal(g[which == i], gi)
     assert (d[which == 0] > 0).sum() > 100 and (d[which == 1] > 0).sum() > 100 and not d[which == 2].any()
+
+
+def test_a_cell_a_hair_short_of_halfway_between_pixels_goes_where_the_camera_model_puts_it():
+    # no lens: pixel x = f q + cx. Column 0's centre at 101.5 - 2e-6 px belongs to pixel 101 (the model's np.rint);
+    # a float32 map holds it as 101.5, which rounds to even, 102
+    cam = simple_camera(320, 240, 50)
+    f, cx = cam.K[0, 0], cam.K[0, 2]
+    mask = np.zeros((240, 320), bool)
+    mask[:, 101] = True
+    origin = np.array([(101.5 - 2e-6 - cx) / f, -0.1])
+    got = grid_cells_inside(mask, cam, origin, 1.0 / f, (4, 20))
+    assert got[:, 0].all() and not got[:, 1:].any()

@@ -114,6 +114,9 @@ class OutsideFields:
         return d, grad * self.f[w][:, None]
 
 
+TIE_PX = 1e-3   # pixels from halfway between two pixel centres: too near for a float32 map
+
+
 def grid_cells_inside(mask, camera, origin, step, size):
     """(ny, nx) bool: whether the cell centres origin + step (i, j) (undistorted normalized plane, ``size`` =
     (nx, ny)) fall, through ``camera``'s lens and intrinsics, on a pixel of ``mask`` (H, W) bool (the nearest
@@ -122,7 +125,8 @@ def grid_cells_inside(mask, camera, origin, step, size):
     OpenCV's undistortion map does the lens for every cell (a virtual pinhole camera with focal 1 / step whose
     pixels are the cells), ten times as fast as the model's own ``normalized_to_pixels`` on the half a million
     cells of a grasp-scale silhouette's grid, where it took 60-120 ms a view, a tenth of a reconstruction. That
-    map ignores K's skew, added after it (u = fx x + s y + cx, with y = (v - cy) / fy)."""
+    map ignores K's skew, added after it (u = fx x + s y + cx, with y = (v - cy) / fy), and holds float32: the
+    cells within TIE_PX of halfway between two pixels are projected by the model, so every cell is the model's."""
     K = np.asarray(camera.K, float)
     f = 1.0 / step
     cells_K = np.array([[f, 0.0, -origin[0] * f], [0.0, f, -origin[1] * f], [0.0, 0.0, 1.0]])
@@ -132,9 +136,22 @@ def grid_cells_inside(mask, camera, origin, step, size):
                                          (int(size[0]), int(size[1])), cv2.CV_32FC1)
     if K[0, 1] != 0.0:
         mx = (mx + K[0, 1] * (my - K[1, 2]) / K[1, 1]).astype(np.float32)
-    got = cv2.remap(np.asarray(mask, np.uint8), mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
-                    borderValue=0)
-    return got.astype(bool)
+    mask = np.asarray(mask, bool)
+    got = cv2.remap(mask.astype(np.uint8), mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                    borderValue=0).astype(bool)
+    # the map is float32 (3e-5 px at 1000 px): a centre that close to halfway between two pixels is projected again
+    # by the model itself (a tuning drill's cell at 551.499996 px had gone to the other pixel, and its union then
+    # to another local minimum: IoU 0.97 -> 0.84)
+    near = (np.abs(mx - np.floor(mx) - 0.5) < TIE_PX) | (np.abs(my - np.floor(my) - 0.5) < TIE_PX)
+    rows, cols = np.nonzero(near)
+    if len(rows):
+        q = np.column_stack([origin[0] + step * cols, origin[1] + step * rows])
+        px = np.rint(camera.normalized_to_pixels(q)).astype(np.int64)
+        H, W = mask.shape
+        ok = (px[:, 0] >= 0) & (px[:, 0] < W) & (px[:, 1] >= 0) & (px[:, 1] < H)
+        got[rows, cols] = False
+        got[rows[ok], cols[ok]] = mask[px[ok, 1], px[ok, 0]]
+    return got
 
 
 def sample_bilinear(field, xy):
