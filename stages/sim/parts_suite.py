@@ -51,7 +51,8 @@ the several-part confidence on it); :data:`ELEVENTH_HELD_OUT_SEEDS` those of ses
 (session 30 looked at a stool and a hammer's segmentation); :data:`TWELFTH_HELD_OUT_SEEDS` those of session 30's
 final method: spent (session 31 looked at its stools and tuned the thinning and the views' consensus on them);
 :data:`THIRTEENTH_HELD_OUT_SEEDS` those of session 31's final method: spent (session 32 looked at a stool's and a
-hammer's segmentation and at realistic hammers).
+hammer's segmentation and at realistic hammers); :data:`FOURTEENTH_HELD_OUT_SEEDS` those of session 32's final
+method: spent (session 33 looked at their three-view stools' answers).
 """
 
 from __future__ import annotations
@@ -72,7 +73,7 @@ PLACEMENTS = ("table", "air")
 CONDITIONS = ("ideal", "realistic")
 VIEW_COUNTS = (3, 5)
 TUNING_SEEDS = tuple(range(0, 16))
-HELD_OUT_SEEDS = tuple(range(1450, 1498))
+HELD_OUT_SEEDS = tuple(range(1550, 1598))
 FIRST_HELD_OUT_SEEDS = tuple(range(300, 348))
 SECOND_HELD_OUT_SEEDS = tuple(range(350, 398))
 THIRD_HELD_OUT_SEEDS = tuple(range(450, 498))
@@ -86,6 +87,7 @@ TENTH_HELD_OUT_SEEDS = tuple(range(1050, 1098))
 ELEVENTH_HELD_OUT_SEEDS = tuple(range(1150, 1198))
 TWELFTH_HELD_OUT_SEEDS = tuple(range(1250, 1298))
 THIRTEENTH_HELD_OUT_SEEDS = tuple(range(1350, 1398))
+FOURTEENTH_HELD_OUT_SEEDS = tuple(range(1450, 1498))
 SIZE_RANGE_M = (0.08, 0.30)          # the object's largest dimension
 TABLE_PLANE = (0.0, 0.0, 1.0, 0.0)   # the table z = 0, object above it
 SEED_BASE = 70_000                   # this suite's random streams, apart from the realistic suite's
