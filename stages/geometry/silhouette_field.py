@@ -75,7 +75,6 @@ class OutsideFields:
     array; the fields themselves are not)."""
 
     def __init__(self, fields):
-        self.n = len(fields)
         self.empty = np.array([f.empty for f in fields])
         shapes = np.array([f.D.shape if not f.empty else (1, 1) for f in fields])
         self.ny, self.nx = shapes[:, 0], shapes[:, 1]
@@ -124,7 +123,7 @@ def grid_cells_inside(mask, camera, origin, step, size):
 
     OpenCV's undistortion map does the lens for every cell (a virtual pinhole camera with focal 1 / step whose
     pixels are the cells), ten times as fast as the model's own ``normalized_to_pixels`` on the half a million
-    cells of a grasp-scale silhouette's grid, where it took 60-120 ms a view, a tenth of a reconstruction. That
+    cells of a grasp-scale silhouette's grid, where it took 50-100 ms a view (5-10 % of a reconstruction). That
     map ignores K's skew, added after it (u = fx x + s y + cx, with y = (v - cy) / fy), and holds float32: the
     cells within TIE_PX of halfway between two pixels are projected by the model, so every cell is the model's."""
     K = np.asarray(camera.K, float)

@@ -52,7 +52,7 @@ the several-part confidence on it); :data:`ELEVENTH_HELD_OUT_SEEDS` those of ses
 final method: spent (session 31 looked at its stools and tuned the thinning and the views' consensus on them);
 :data:`THIRTEENTH_HELD_OUT_SEEDS` those of session 31's final method: spent (session 32 looked at a stool's and a
 hammer's segmentation and at realistic hammers); :data:`FOURTEENTH_HELD_OUT_SEEDS` those of session 32's final
-method: spent (session 33 looked at their three-view stools' answers).
+method: spent (session 33 read the candidates recorded for its scenes under the targets).
 """
 
 from __future__ import annotations
