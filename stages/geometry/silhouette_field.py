@@ -58,13 +58,7 @@ class OutsideField:
         cc = np.column_stack([np.clip(c[:, 0], 0, nx - 1), np.clip(c[:, 1], 0, ny - 1)])
         beyond = c - cc
         both = sample_bilinear(self._stack, cc)
-        d, g = both[:, 0], both[:, 1:]
-        out = np.linalg.norm(beyond, axis=1)
-        far = out > 0
-        d[far] += out[far]
-        g[far] = beyond[far] / out[far, None]
-        d[~good] = 0.0
-        g[~good] = 0.0
+        d, g = _past_the_grid(both[:, 0], both[:, 1:], beyond, good)
         return d, g * self.f
 
 
@@ -103,14 +97,21 @@ class OutsideFields:
         g = self.grid
         both = (g[row0 + x0] * (1 - fx) * (1 - fy) + g[row0 + x1] * fx * (1 - fy)
                 + g[row1 + x0] * (1 - fx) * fy + g[row1 + x1] * fx * fy)
-        d, grad = both[:, 0], both[:, 1:]
-        out = np.linalg.norm(beyond, axis=1)
-        far = out > 0
-        d[far] += out[far]
-        grad[far] = beyond[far] / out[far, None]
-        d[~good] = 0.0
-        grad[~good] = 0.0
+        d, grad = _past_the_grid(both[:, 0], both[:, 1:], beyond, good)
         return d, grad * self.f[w][:, None]
+
+
+def _past_the_grid(d, g, beyond, good):
+    """The samples' distances (N,) and gradients (N, 2), in place, for samples ``beyond`` (N, 2) cells past the
+    grid's edge (the distance grows by as much, the gradient points away) and those not ``good`` (lost, or in an
+    empty field: 0 and no gradient). Returns (d, g)."""
+    out = np.linalg.norm(beyond, axis=1)
+    far = out > 0
+    d[far] += out[far]
+    g[far] = beyond[far] / out[far, None]
+    d[~good] = 0.0
+    g[~good] = 0.0
+    return d, g
 
 
 TIE_PX = 1e-3   # pixels from halfway between two pixel centres: too near for a float32 map
