@@ -1016,10 +1016,11 @@ DIAMOND_E2 = 1.5
 DIAMOND_TRIES = 2
 
 
-def _turn_diamonds(best, masks, views, silhouettes, opt, refine_options, plane, tried, fields):
+def _turn_diamonds(best, masks, views, silhouettes, opt, refine_options, plane, tried, fields, forced=None):
     """The best's diamonds (parts with e2 > DIAMOND_E2), largest first, at most DIAMOND_TRIES: each turned by 45 deg
     into its square (``sq.square_diamond_dual``), the union refined again from there and weighed by the rule against
-    the best (the same parts agreeing better, or fewer as well). Returns the best."""
+    the best (the same parts agreeing better, or fewer as well); ``forced`` (``--parts N``): refined unpruned, as
+    the forced candidates are, and kept when its N parts agree better. Returns the best."""
     turned = set()
     for _ in range(DIAMOND_TRIES):
         X = best[0]
@@ -1032,8 +1033,11 @@ def _turn_diamonds(best, masks, views, silhouettes, opt, refine_options, plane, 
         X0 = X.copy()
         X0[j] = sq.from_pose(a, e, R, X[j, 8:11])
         ek, _, Xn, bk = _best_start([("diamond turned", X0)], len(X0), masks, views, silhouettes, opt, refine_options,
-                                    plane, None, tried, fields)
-        best = rule_step(best, (Xn, ek, bk), opt, None, 0, fewer_slack=0.25 * opt.gain_abs)[0]
+                                    plane, forced, tried, fields)
+        if forced:
+            best = (Xn, ek, bk) if len(Xn) == forced and ek < best[1] else best
+        else:
+            best = rule_step(best, (Xn, ek, bk), opt, None, 0, fewer_slack=0.25 * opt.gain_abs)[0]
     return best
 
 
@@ -1348,6 +1352,8 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
     if not forced:
         best = _after_search(best, partitions, hull, masks, views, silhouettes, opt, refine_options, plane, tried,
                              fields, camera_sigma)
+    elif len(best[0]) == forced:
+        best = _turn_diamonds(best, masks, views, silhouettes, opt, refine_options, plane, tried, fields, forced)
     if forced and len(best[0]) != forced:
         raise ShapesilError(f"--parts {forced}: found no start of {forced} parts in the visual hull "
                             f"(tried up to {max((t['parts'] for t in tried), default=1)})")

@@ -967,3 +967,19 @@ def test_a_stools_seat_that_ended_a_diamond_is_turned_into_its_square():
     lo = cap.scene.solid.mesh(24)[0].min(axis=0) - 0.02
     hi = cap.scene.solid.mesh(24)[0].max(axis=0) + 0.02
     assert union_iou(res.parts, cap.scene.solid, lo, hi) > 0.87
+
+
+def test_a_forced_count_turns_its_diamonds_too():
+    """``--parts 4`` on a stool from three views in the air, exact silhouettes (the suite's seed 1359, spent): the
+    four parts' seat ended a diamond at the bound (union IoU 0.705); turned and refined unpruned as the forced
+    candidates are, four parts still, union IoU 0.855 measured."""
+    from stages.sim import parts_suite as ps
+
+    cap = ps.parts_capture(1359, "ideal", "stool", 3, "air")
+    opt = ReconstructOptions(support_plane=cap.support_plane, parts=PartsOptions(parts="4"))
+    res = reconstruct_viewset(cap.views, opt, masks=cap.masks)
+    assert any(t.get("start") == "diamond turned" and t["parts"] == 4 for t in res.parts_info["tried"])
+    assert len(res.parts) == 4 and np.all(res.parts[:, 4] < 1.5)
+    lo = cap.scene.solid.mesh(24)[0].min(axis=0) - 0.02
+    hi = cap.scene.solid.mesh(24)[0].max(axis=0) + 0.02
+    assert union_iou(res.parts, cap.scene.solid, lo, hi) > 0.84
