@@ -1042,10 +1042,13 @@ def _turn_diamonds(best, masks, views, silhouettes, opt, refine_options, plane, 
 
 
 def _after_search(best, partitions, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields,
-                  camera_sigma):
-    """Auto, after the search over K: the over-cut where a cut jumped (``_over_cut``), then parts grown where the
-    views show them (``_seen_grow``), then the best thinned (``_thin``) and its diamonds turned (``_turn_diamonds``).
-    Returns the best."""
+                  camera_sigma, forced=None):
+    """After the search over K, auto: the over-cut where a cut jumped (``_over_cut``), then parts grown where the
+    views show them (``_seen_grow``), then the best thinned (``_thin``) and its diamonds turned (``_turn_diamonds``);
+    forced (``--parts N``): the diamonds of its N parts turned. Returns the best."""
+    if forced:
+        return (_turn_diamonds(best, masks, views, silhouettes, opt, refine_options, plane, tried, fields, forced)
+                if len(best[0]) == forced else best)
     if partitions.jumped and best[1] >= opt.gain_abs:
         best = _over_cut(partitions, best, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields,
                          camera_sigma)
@@ -1349,11 +1352,8 @@ def choose_parts(x1, points, masks, views, silhouettes, options=None, refine_opt
         last = X
         # pruned back to fewer parts: as well within a quarter of the absolute margin (the pruning's tolerance)
         best, misses = rule_step(best, (X, ek, bk), opt, forced, misses, fewer_slack=0.25 * opt.gain_abs)
-    if not forced:
-        best = _after_search(best, partitions, hull, masks, views, silhouettes, opt, refine_options, plane, tried,
-                             fields, camera_sigma)
-    elif len(best[0]) == forced:
-        best = _turn_diamonds(best, masks, views, silhouettes, opt, refine_options, plane, tried, fields, forced)
+    best = _after_search(best, partitions, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields,
+                         camera_sigma, forced)
     if forced and len(best[0]) != forced:
         raise ShapesilError(f"--parts {forced}: found no start of {forced} parts in the visual hull "
                             f"(tried up to {max((t['parts'] for t in tried), default=1)})")
