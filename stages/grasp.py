@@ -52,8 +52,10 @@ trial (the object perturbed rigidly about the grasped part's centre): the closin
 line between the open fingers (and the fingers' thickness beyond) meets no other
 part, so no grasp closes through the handle into the body, and neither finger nor
 the palm, along its approach corridor, touches another part (the same
-separating-axis test). All parts' grasps are ranked together; each says which
-``part`` it holds.
+separating-axis test). A blocked grasp is moved out of the way before it is given
+up (``_moved_clear``: pulled back along -z, slid along x, alone and together, each
+move checked again), so a mug wider than the gripper is held by its handle's outer
+end. All parts' grasps are ranked together; each says which ``part`` it holds.
 """
 
 from __future__ import annotations
@@ -265,6 +267,8 @@ class Candidates:
     contacts: np.ndarray   # (N, 2, 3) world
     normals: np.ndarray    # (N, 2, 3) world, outward
     rejected: dict = field(default_factory=dict)
+    source: np.ndarray | None = None   # (N,) which of the rows given to _contact_checks each one is
+    side: np.ndarray | None = None     # (N,) the origin slid along x off the central closing line (None: 0)
 
 
 def _frames(c_world, down, step_deg, extra):
@@ -440,7 +444,7 @@ def _contact_checks(a, e, R_sq, centre, g, plane, R, t, y, opening, bite, depth,
     contacts = np.stack([t[sel] + s_lo[sel, None] * y[sel], t[sel] + s_hi[sel, None] * y[sel]], axis=1)
     normals = np.stack([n_lo[sel] @ R_sq.T, n_hi[sel] @ R_sq.T], axis=1)
     return Candidates(R[sel], t[sel], w[sel], opening[sel], bite[sel], depth[sel], ang[sel], contacts, normals,
-                      rejected)
+                      rejected, sel)
 
 
 # --- quality -----------------------------------------------------------------------------
@@ -606,6 +610,8 @@ def _near(Ri, ti, Rj, tj, dist):
 
 
 OTHER_PART = "closing line or gripper meets another part"
+MOVE_BACK = (0.25, 0.5, 0.75, 1.0)   # a blocked grasp pulled back by these fractions of the pad length ...
+MOVE_SIDE = (0.25, 0.5, 0.75)        # ... and slid sideways by these of the finger width (_moved_clear)
 
 
 def _part_candidates(X, k, g, plane, opt, units_m):
@@ -616,18 +622,78 @@ def _part_candidates(X, k, g, plane, opt, units_m):
     rejected[OTHER_PART] = 0
     if cand is None:
         return cand, rejected, narrowest
-    back = opt.approach_distance * units_m
-    blocked = np.zeros(len(cand.t), bool)
+    blocked = _blocked_by_others(X, k, cand.R, cand.t, cand.opening, g, opt.approach_distance * units_m)
+    moved, rescued = (_moved_clear(X, k, cand, blocked, g, plane, opt, units_m) if blocked.any()
+                      else (None, np.zeros(0, bool)))
+    rejected[OTHER_PART] = int(blocked.sum()) - int(rescued.sum())
+    pieces = [_rows(cand, ~blocked)] + ([moved] if moved is not None else [])
+    pieces = [c for c in pieces if len(c.t)]
+    if not pieces:
+        return None, rejected, narrowest
+    return _joined(pieces, rejected), rejected, narrowest
+
+
+def _blocked_by_others(X, k, R, t, opening, g, back):
+    """(M,) bool: grasps of part k that another part of the stack is in the way of."""
+    blocked = np.zeros(len(t), bool)
     for j in range(len(X)):
         if j != k:
-            blocked |= blocked_by_part(X[j], cand.R, cand.t, cand.opening, g, back)
-    rejected[OTHER_PART] = int(blocked.sum())
-    if blocked.all():
-        return None, rejected, narrowest
-    keep = ~blocked
-    cand = Candidates(cand.R[keep], cand.t[keep], cand.width[keep], cand.opening[keep], cand.bite[keep],
-                      cand.depth[keep], cand.normal_angle[keep], cand.contacts[keep], cand.normals[keep], rejected)
-    return cand, rejected, narrowest
+            blocked |= blocked_by_part(X[j], R, t, opening, g, back)
+    return blocked
+
+
+def _rows(cand, sel):
+    """The candidates ``sel`` (bool or indices) of ``cand``."""
+    return Candidates(cand.R[sel], cand.t[sel], cand.width[sel], cand.opening[sel], cand.bite[sel],
+                      cand.depth[sel], cand.normal_angle[sel], cand.contacts[sel], cand.normals[sel],
+                      side=None if cand.side is None else cand.side[sel])
+
+
+def _joined(cands, rejected):
+    """Several Candidates as one (their rows in order)."""
+    if len(cands) == 1:
+        return cands[0]
+    side = None if all(c.side is None for c in cands) else np.concatenate(
+        [np.zeros(len(c.t)) if c.side is None else c.side for c in cands])
+    return Candidates(*(np.concatenate([getattr(c, f) for c in cands]) for f in
+                        ("R", "t", "width", "opening", "bite", "depth", "normal_angle", "contacts", "normals")),
+                      rejected, side=side)
+
+
+def _moved_clear(X, k, cand, blocked, g, plane, opt, units_m):
+    """The ``blocked`` grasps of part k moved out of the other parts' way: each grasp origin pulled back
+    along -z (a shallower bite: ``MOVE_BACK`` of the pad length, the bite kept at least a quarter pad and
+    a margin) and slid along x (the pads' width: ``MOVE_SIDE`` of the finger width, either way), alone and
+    together, each move checked again as a new candidate (contacts, friction cone, own part, plane) and
+    against every other part. A handle that reaches out of a mug's body is held by its outer end this way,
+    its fingertips short of the body. (Candidates of the moves that clear or None, (M,) bool: which
+    blocked grasps have at least one.)"""
+    x = X[k]
+    a, e = x[0:3], np.minimum(x[3:5], E_MAX)
+    R_sq, centre = sq.rotation(x), x[8:11]
+    idx = np.flatnonzero(blocked)
+    moves = [(b * g.pad_length, s * g.finger_width) for b in (0.0,) + MOVE_BACK
+             for s in (0.0,) + tuple(v for m in MOVE_SIDE for v in (m, -m)) if (b, s) != (0.0, 0.0)]
+    if not moves:
+        return None, np.zeros(len(idx), bool)
+    back_m, side_m = (np.repeat(np.array(v), len(idx)) for v in zip(*moves))
+    src = np.tile(idx, len(moves))
+    R = cand.R[src]
+    bite, depth = cand.bite[src] - back_m, cand.depth[src] - back_m
+    ok = bite >= max(opt.margin * units_m, g.pad_length / 4)
+    src, R, bite, depth, back_m, side_m = src[ok], R[ok], bite[ok], depth[ok], back_m[ok], side_m[ok]
+    if not len(src):
+        return None, np.zeros(len(idx), bool)
+    t = cand.t[src] - back_m[:, None] * R[:, :, 2] + side_m[:, None] * R[:, :, 0]
+    back = opt.approach_distance * units_m
+    moved = _contact_checks(a, e, R_sq, centre, g, plane, R, t, R[:, :, 1], cand.opening[src], bite, depth, back,
+                            opt, units_m, {})
+    if moved is None:
+        return None, np.zeros(len(idx), bool)
+    moved.side = side_m[moved.source]
+    free = ~_blocked_by_others(X, k, moved.R, moved.t, moved.opening, g, back)
+    rescued = np.isin(idx, src[moved.source][free])
+    return (_rows(moved, free) if free.any() else None), rescued
 
 
 def _score(x, others, g, plane, cand, unc, opt, units_m, down):
@@ -648,7 +714,11 @@ def _score(x, others, g, plane, cand, unc, opt, units_m, down):
     # near ties: top-down, through the centre, closing along a well-constrained direction, narrower
     along = np.abs(cand.R[:, :, 1] @ sq.rotation(x))           # the closing direction on the superquadric's axes
     size_sd = np.sqrt((along ** 2) @ unc.object_size ** 2)
-    pref = (0.35 * (1 + z @ down) / 2 + 0.25 * (1 - np.abs(cand.depth) / np.maximum(hz, 1e-12))
+    centred = 1 - np.abs(cand.depth) / np.maximum(hz, 1e-12)
+    if cand.side is not None:       # a grasp slid sideways (_moved_clear) is off the centre that way too
+        hx = support(cand.R[:, :, 0] @ sq.rotation(x), x[0:3], np.minimum(x[3:5], E_MAX))
+        centred = centred - np.abs(cand.side) / np.maximum(hx, 1e-12)
+    pref = (0.35 * (1 + z @ down) / 2 + 0.25 * centred
             + 0.3 * unc.object_size.min() / size_sd + 0.1 * (1 - cand.width / g.max_opening))
     return succ, tried, quality_est, pref
 
@@ -737,9 +807,7 @@ def _scored(X, per_part, g, plane, uncs, opt, units_m, down, rejected):
         scores.append(_score(X[k], others, g, plane, cand, uncs[k], opt, units_m, down))
         cands.append(cand)
         parts.append(np.full(len(cand.t), k))
-    cand = cands[0] if len(cands) == 1 else Candidates(
-        *(np.concatenate([getattr(c, f) for c in cands]) for f in
-          ("R", "t", "width", "opening", "bite", "depth", "normal_angle", "contacts", "normals")), rejected)
+    cand = _joined(cands, rejected)
     part_of = np.concatenate(parts)
     succ, tried, quality_est, pref = (np.concatenate([sc[i] for sc in scores]) for i in range(4))
     return cand, part_of, succ, tried, quality_est, pref

@@ -644,6 +644,42 @@ def test_a_small_hammer_lying_flat_is_held_low_and_said_to_be_risky(monkeypatch)
     assert not plan.grasps and "too flat" in plan.message
 
 
+# the multi-part suite's mugs (spent seeds) as the pipeline reconstructed them, with the confidence it gave:
+# bodies 105-131 mm across (wider than the Panda opens), handles reaching 25-40 mm out of them
+SUITE_MUGS = {
+    (1560, 3, "air"): (0.57, [[0.06568, 0.06566, 0.09427, 0.17828, 1.00188, 0.07422, 0.83302, -0.30987, 0.59565,
+                                -0.00043, 0.11483],
+                               [0.06221, 0.03913, 0.00925, 0.52506, 0.06156, -1.99794, 1.0525, 2.42146, 0.63344,
+                                -0.03893, 0.095]]),
+    (1592, 5, "table"): (0.94, [[0.05297, 0.05287, 0.07063, 0.01, 1.00336, 1.72293, 1.57032, -0.03747, 0.6645,
+                                 -0.08169, 0.05283],
+                                [0.04291, 0.00399, 0.0132, 0.25682, 0.26926, 0.01166, 0.01275, -1.42855, 0.66414,
+                                 -0.08025, 0.11249]]),
+}
+
+
+@pytest.mark.parametrize("seed, views, placement", list(SUITE_MUGS))
+def test_a_wide_mug_is_held_by_its_handle_short_of_the_body(monkeypatch, seed, views, placement):
+    """Every grasp through the handle's centre put a fingertip or a finger's edge into the body (1560 in the air,
+    1592 on its side with its handle up): no grasp at all, where the judge holds the true mug by its handle.
+    Pulled back and slid along the pads, the blocked grasps clear the body and hold."""
+    from stages.sim.parts_suite import parts_scene
+    from stages.sim.simulate import scene_from_dict
+
+    doc = parts_scene(seed, None, views, placement)
+    plane = None if doc.get("support_plane") is None else np.asarray(doc["support_plane"], float)
+    obj = true_object(scene_from_dict(doc).solid, plane)
+    conf, X = SUITE_MUGS[(seed, views, placement)]
+    X = np.array(X)
+    plan = G.plan_grasps(X, PANDA, plane, {"confidence": conf})
+    assert len(plan.grasps) >= 4 and {gr["part"] for gr in plan.grasps} == {1}
+    assert all(judge_record(obj, PANDA, gr)["ok"] for gr in plan.grasps)   # 4 and 10 measured, all held
+    assert plan.grasps[0]["quality"] > 0.6                                # 0.665, 0.703 measured
+    monkeypatch.setattr(G, "MOVE_BACK", ())
+    monkeypatch.setattr(G, "MOVE_SIDE", ())
+    assert not G.plan_grasps(X, PANDA, plane, {"confidence": conf}).grasps
+
+
 def test_one_part_plan_is_the_same_as_a_stack_of_one():
     x = box_x((0.06, 0.04, 0.10))
     a, b = G.plan_grasps(x, PANDA, TABLE, CONFIDENT), G.plan_grasps(x[None], PANDA, TABLE, CONFIDENT)
