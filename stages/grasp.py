@@ -15,7 +15,8 @@ How candidates are made (all analytic on the superquadric):
    (every 22.5 deg in each axis plane). The closing line through the centre meets
    the surface at an antipodal pair (central symmetry); a direction is kept when
    both contact normals lie within ``max_normal_angle_deg`` of it and the width
-   fits the gripper.
+   fits the gripper. In each axis plane the level direction (across the support
+   plane's normal, or world z) is tried too (``_level_directions``).
 2. Approach directions around each closing axis every 15 deg, starting from the
    most top-down one, plus the superquadric's axes perpendicular to it.
 3. Depth: the closing line goes through the centre when the palm and the table
@@ -329,7 +330,7 @@ def make_candidates(x, g, plane, opt, units_m):
     a, e = x[0:3], np.minimum(x[3:5], E_MAX)
     R_sq, centre = sq.rotation(x), x[8:11]
     rejected = {}
-    cl, width_c, narrowest = _closing_chords(a, e, g, opt, units_m, rejected)
+    cl, width_c, narrowest = _closing_chords(a, e, g, opt, units_m, rejected, _level_directions(R_sq, plane))
     if cl is None:
         return None, rejected, narrowest
     R, z, y, wc, opening, hz = _approach_frames(cl, width_c, R_sq, a, e, plane, g, opt, units_m)
@@ -348,10 +349,29 @@ def make_candidates(x, g, plane, opt, units_m):
     return cand, rejected, narrowest
 
 
-def _closing_chords(a, e, g, opt, units_m, rejected):
-    """The closing directions (superquadric frame) whose central antipodal chord the gripper can close on:
-    (directions (M, 3) or None, chord widths (M,), the narrowest chord); counts the others in ``rejected``."""
+def _level_directions(R_sq, plane):
+    """(L, 3) superquadric-frame directions, one in each of its axis planes, that lie level (across the support
+    plane's normal, or world z in the air) and are not already within 2 deg of a ``closing_directions`` one: a
+    round bar lying on the table is closed on level, its fingers equally high, however it is turned about its axis."""
+    up = R_sq.T @ (plane[:3] if plane is not None else np.array([0.0, 0.0, 1.0]))
+    grid = closing_directions()
+    out = []
+    for k in range(3):
+        v = np.cross(np.eye(3)[k], up)
+        n = np.linalg.norm(v)
+        if n < 1e-6 or np.abs(grid @ (v / n)).max() >= math.cos(math.radians(2.0)):
+            continue
+        out.append(v / n)
+    return np.array(out).reshape(-1, 3)
+
+
+def _closing_chords(a, e, g, opt, units_m, rejected, level=None):
+    """The closing directions (superquadric frame; ``closing_directions`` and the ``level`` ones) whose central
+    antipodal chord the gripper can close on: (directions (M, 3) or None, chord widths (M,), the narrowest
+    chord); counts the others in ``rejected``."""
     cl = closing_directions()
+    if level is not None and len(level):
+        cl = np.concatenate([cl, level])
     hit, s_lo, s_hi, n_lo, n_hi = line_intersection(np.zeros_like(cl), cl, a, e)
     cos_lo = -np.einsum("ij,ij->i", n_lo, cl)
     cos_hi = np.einsum("ij,ij->i", n_hi, cl)
@@ -611,7 +631,7 @@ def _near(Ri, ti, Rj, tj, dist):
 
 OTHER_PART = "closing line or gripper meets another part"
 MOVE_BACK = (0.25, 0.5, 0.75, 1.0)   # a blocked grasp pulled back by these fractions of the pad length ...
-MOVE_SIDE = (0.25, 0.5, 0.75)        # ... and slid sideways by these of the finger width (_moved_clear)
+MOVE_SIDE = (0.25, 0.5, 0.75, 1.0, 1.5)  # ... and slid sideways by these of the finger width (_moved_clear)
 
 
 def _part_candidates(X, k, g, plane, opt, units_m):

@@ -644,6 +644,26 @@ def test_a_small_hammer_lying_flat_is_held_low_and_said_to_be_risky(monkeypatch)
     assert not plan.grasps and "too flat" in plan.message
 
 
+@pytest.mark.parametrize("psi_deg", [0.0, 5.0, 11.25])
+def test_a_round_bar_lying_on_the_table_is_closed_on_level_however_it_is_turned(monkeypatch, psi_deg):
+    """A 24.6 mm bar (the suite's T handles' bars) lying on the table, turned about its own axis: on the 22.5 deg
+    grid of closing directions alone the nearest could be 11 deg off level, the lower finger's outer edge 7 mm
+    nearer the table, and at 11.25 deg no depth cleared it (at 5 deg the quality fell to 0.28)."""
+    from stages.formats.solid_file import solid_from_dict
+
+    r, c = 0.0123, [0.5, 0.0, 0.0123]
+    truth = solid_from_dict({"type": "cylinder", "radius": r, "height": 0.127,
+                             "pose": {"position": c, "euler_zyz_deg": [0, 90, 0]}}, "bar")
+    x = np.array([r, r, 0.0635, 0.05, 1.0, 0, np.pi / 2, np.radians(psi_deg), *c])
+    plan = G.plan_grasps(x, PANDA, TABLE, {"confidence": 0.9})
+    best = plan.grasps[0]
+    assert abs(best["closing"][2]) < 1e-9 and best["quality"] > 0.6             # 0.611 at every turn
+    assert judge_record(true_object(truth, TABLE), PANDA, best)["ok"]
+    if psi_deg == 11.25:
+        monkeypatch.setattr(G, "_level_directions", lambda R_sq, plane: np.zeros((0, 3)))
+        assert not G.plan_grasps(x, PANDA, TABLE, {"confidence": 0.9}).grasps
+
+
 # the multi-part suite's mugs (spent seeds) as the pipeline reconstructed them, with the confidence it gave:
 # bodies 105-131 mm across (wider than the Panda opens), handles reaching 25-40 mm out of them
 SUITE_MUGS = {
@@ -678,6 +698,27 @@ def test_a_wide_mug_is_held_by_its_handle_short_of_the_body(monkeypatch, seed, v
     monkeypatch.setattr(G, "MOVE_BACK", ())
     monkeypatch.setattr(G, "MOVE_SIDE", ())
     assert not G.plan_grasps(X, PANDA, plane, {"confidence": conf}).grasps
+
+
+def test_a_t_handle_lying_on_the_table_is_held_by_its_bar_beside_the_stem(monkeypatch):
+    """The suite's T handle 1477 (spent; three views, as reconstructed, confidence 0.25): every grasp across the bar's
+    centre closes into the stem, which meets the bar there; slid along the bar by one and a half finger widths
+    (30 mm: the stem's 11 mm and the pad's 20 mm) it clears. Slides of up to three quarters of the pad: nothing."""
+    from stages.sim.parts_suite import parts_scene
+    from stages.sim.simulate import scene_from_dict
+
+    X = np.array([[0.01232, 0.01232, 0.06343, 0.01, 0.99387, 2.81526, 1.57063, -1.06071, 0.58106, -0.11767, 0.01232],
+                  [0.00559, 0.00559, 0.03113, 0.02873, 0.96058, -1.89788, 1.57034, 1.93507, 0.59511, -0.07611,
+                   0.01232]])
+    doc = parts_scene(1477, None, 3, "table")
+    plane = np.asarray(doc["support_plane"], float)
+    obj = true_object(scene_from_dict(doc).solid, plane)
+    plan = G.plan_grasps(X, PANDA, plane, {"confidence": 0.25})
+    assert len(plan.grasps) >= 4 and all(gr["part"] == 0 for gr in plan.grasps)
+    assert all(judge_record(obj, PANDA, gr)["ok"] for gr in plan.grasps)
+    assert 0.3 < plan.grasps[0]["quality"] < 0.5     # 0.338: the confidence of 0.25 caps it
+    monkeypatch.setattr(G, "MOVE_SIDE", (0.25, 0.5, 0.75))
+    assert not G.plan_grasps(X, PANDA, plane, {"confidence": 0.25}).grasps
 
 
 def test_one_part_plan_is_the_same_as_a_stack_of_one():
