@@ -52,7 +52,9 @@ the several-part confidence on it); :data:`ELEVENTH_HELD_OUT_SEEDS` those of ses
 final method: spent (session 31 looked at its stools and tuned the thinning and the views' consensus on them);
 :data:`THIRTEENTH_HELD_OUT_SEEDS` those of session 31's final method: spent (session 32 looked at a stool's and a
 hammer's segmentation and at realistic hammers); :data:`FOURTEENTH_HELD_OUT_SEEDS` those of session 32's final
-method: spent (session 33 read the candidates recorded for its scenes under the targets).
+method: spent (session 33 read the candidates recorded for its scenes under the targets);
+:data:`FIFTEENTH_HELD_OUT_SEEDS` those of session 33's final method: spent (session 34 replayed the grasp
+planner on its recorded reconstructions and looked at its mugs' grasps).
 """
 
 from __future__ import annotations
@@ -73,7 +75,7 @@ PLACEMENTS = ("table", "air")
 CONDITIONS = ("ideal", "realistic")
 VIEW_COUNTS = (3, 5)
 TUNING_SEEDS = tuple(range(0, 16))
-HELD_OUT_SEEDS = tuple(range(1550, 1598))
+HELD_OUT_SEEDS = tuple(range(1650, 1698))
 FIRST_HELD_OUT_SEEDS = tuple(range(300, 348))
 SECOND_HELD_OUT_SEEDS = tuple(range(350, 398))
 THIRD_HELD_OUT_SEEDS = tuple(range(450, 498))
@@ -88,6 +90,7 @@ ELEVENTH_HELD_OUT_SEEDS = tuple(range(1150, 1198))
 TWELFTH_HELD_OUT_SEEDS = tuple(range(1250, 1298))
 THIRTEENTH_HELD_OUT_SEEDS = tuple(range(1350, 1398))
 FOURTEENTH_HELD_OUT_SEEDS = tuple(range(1450, 1498))
+FIFTEENTH_HELD_OUT_SEEDS = tuple(range(1550, 1598))
 SIZE_RANGE_M = (0.08, 0.30)          # the object's largest dimension
 TABLE_PLANE = (0.0, 0.0, 1.0, 0.0)   # the table z = 0, object above it
 SEED_BASE = 70_000                   # this suite's random streams, apart from the realistic suite's
