@@ -215,6 +215,15 @@ def gripper_boxes(g, opening, back=0.0):
     ])
 
 
+def gripper_boxes_at(g, openings, back=0.0):
+    """(M, 3, 2, 3) ``gripper_boxes`` at each of the (M,) ``openings`` (the same numbers, in one go)."""
+    o = np.asarray(openings, float) / 2
+    out = np.repeat(gripper_boxes(g, 0.0, back)[None], len(o), axis=0)
+    out[:, 0, :, 1] += o[:, None]
+    out[:, 1, :, 1] -= o[:, None]
+    return out
+
+
 def clear_of_boxes(boxes, c, Rl, a, e, margin):
     """(M,) bool: the superquadric is clear of every box (separating-axis test, conservative).
 
@@ -449,7 +458,7 @@ def _contact_checks(a, e, R_sq, centre, g, plane, R, t, y, opening, bite, depth,
     # nominal collisions: fingers and palm along the approach, and the plane
     Rl = np.einsum("nji,jk->nik", R, R_sq)               # grasp_from_sq rotations
     cg = np.einsum("nji,nj->ni", R, centre - t)
-    boxes = np.stack([gripper_boxes(g, o, back) for o in opening])
+    boxes = gripper_boxes_at(g, opening, back)
     clear = clear_of_boxes(boxes, cg, Rl, np.broadcast_to(a, cg.shape), e, 0.0)
     rejected["fingers or palm hit the object"] = int((good & ~clear).sum())
     good &= clear
@@ -552,7 +561,7 @@ def blocked_by_part(xj, R, t, opening, g, back, R_j=None, c_j=None, a_j=None):
     hit, s_lo, s_hi, _, _ = line_intersection(p0, d, a_j, e)
     reach = opening / 2 + g.finger_thickness
     on_line = hit & (s_hi >= -reach) & (s_lo <= reach)
-    boxes = np.stack([gripper_boxes(g, o, back) for o in opening])
+    boxes = gripper_boxes_at(g, opening, back)
     cg = np.einsum("mji,mj->mi", R, c_j - t)
     Rgl = np.einsum("mji,mjk->mik", R, R_j)                    # grasp_from_part
     return on_line | ~clear_of_boxes(boxes, cg, Rgl, a_j, e, 0.0)
@@ -588,7 +597,7 @@ def trial_success(x, g, plane, cand, draws, opt, units_m, rows=None, others=()):
     ok &= (s_hi - s_lo) <= opening - WIDTH_SLACK * units_m
     # collisions along the approach (object in the grasp frame)
     back = opt.approach_distance * units_m
-    boxes = np.stack([gripper_boxes(g, o, back) for o in open_c])
+    boxes = gripper_boxes_at(g, open_c, back)
     cg = np.einsum("mji,mj->mi", Rg, co - tg)
     Rgl = np.einsum("mji,mjk->mik", Rg, Ro)                # grasp_from_sq
     ok &= clear_of_boxes(np.repeat(boxes, S, axis=0), cg, Rgl, ao, e, 0.0)

@@ -93,6 +93,13 @@ def test_gripper_boxes_follow_the_frame_definition():
     assert np.isclose(np.abs(corners[:, 1]).max(), 0.1025)
 
 
+def test_the_boxes_at_many_openings_are_the_boxes_at_each():
+    o = np.concatenate([np.random.default_rng(0).uniform(0.0, 0.08, 500), [0.0, 0.08]])
+    for back in (0.0, 0.05):
+        many = G.gripper_boxes_at(PANDA, o, back)
+        assert many.tobytes() == np.stack([G.gripper_boxes(PANDA, v, back) for v in o]).tobytes()
+
+
 def test_the_separating_axis_test_never_misses_a_collision():
     """Conservative: whenever a surface point lies in a box, the test says 'not clear'."""
     rng = np.random.default_rng(3)
