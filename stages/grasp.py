@@ -125,8 +125,8 @@ class GraspOptions:
 
 # --- superquadric geometry, vectorised over rows ------------------------------------------
 
-def _log_f_and_grad(q, e):
-    """log F and grad(log F) at (M, 3) points of the unit-size superquadric with exponents e (2,)."""
+def _log_f_parts(q, e):
+    """(log|x|, log|y|, log|z|, log of the xy term, lA, log F) at (M, 3) points of the unit-size superquadric."""
     e1, e2 = e
     with np.errstate(divide="ignore", invalid="ignore"):
         lx, ly, lz = (np.log(np.abs(q[:, i])) for i in range(3))
@@ -134,6 +134,20 @@ def _log_f_and_grad(q, e):
         lA = e2 / e1 * la
         lB = 2.0 / e1 * lz
         lF = np.logaddexp(lA, lB)
+    return lx, ly, lz, la, lA, lF
+
+
+def _log_f(q, e):
+    """log F alone (as ``_log_f_and_grad`` gives it: -1e300 at the centre) at (M, 3) points."""
+    lF = _log_f_parts(q, e)[5]
+    return np.where(np.isneginf(lF) | np.isnan(lF), -1e300, lF)
+
+
+def _log_f_and_grad(q, e):
+    """log F and grad(log F) at (M, 3) points of the unit-size superquadric with exponents e (2,)."""
+    e1, e2 = e
+    lx, ly, lz, la, lA, lF = _log_f_parts(q, e)
+    with np.errstate(divide="ignore", invalid="ignore"):
         gx = np.sign(q[:, 0]) * (2.0 / e1) * np.exp(lA - la + (2.0 / e2 - 1.0) * lx - lF)
         gy = np.sign(q[:, 1]) * (2.0 / e1) * np.exp(lA - la + (2.0 / e2 - 1.0) * ly - lF)
         gz = np.sign(q[:, 2]) * (2.0 / e1) * np.exp((2.0 / e1 - 1.0) * lz - lF)
@@ -159,7 +173,7 @@ def line_intersection(p0, d, a, e, iterations=8):
     P, D = p0 / a, d / a   # unit-size coordinates; s keeps its meaning
     dd = np.einsum("ij,ij->i", D, D)
     s_in = -np.einsum("ij,ij->i", P, D) / dd
-    lg_in = 0.5 * e[0] * _log_f_and_grad(P + s_in[:, None] * D, e)[0]
+    lg_in = 0.5 * e[0] * _log_f(P + s_in[:, None] * D, e)
     span = 2.0 * np.sqrt(3.0) / np.sqrt(dd)   # the unit superquadric lies in the cube |q| <= 1
     out = lg_in >= 0
     if out.any():  # golden-section search for the gauge's minimum along the line
@@ -168,14 +182,14 @@ def line_intersection(p0, d, a, e, iterations=8):
         g = 0.5 * (math.sqrt(5) - 1)
         for _ in range(24):
             m1, m2 = hi - g * (hi - lo), lo + g * (hi - lo)
-            f1 = _log_f_and_grad(Po + m1[:, None] * Do, e)[0]
-            f2 = _log_f_and_grad(Po + m2[:, None] * Do, e)[0]
+            f1 = _log_f(Po + m1[:, None] * Do, e)
+            f2 = _log_f(Po + m2[:, None] * Do, e)
             left = f1 < f2
             hi = np.where(left, m2, hi)
             lo = np.where(left, lo, m1)
         s_best = 0.5 * (lo + hi)
         s_in[out] = s_best
-        lg_in[out] = 0.5 * e[0] * _log_f_and_grad(Po + s_best[:, None] * Do, e)[0]
+        lg_in[out] = 0.5 * e[0] * _log_f(Po + s_best[:, None] * Do, e)
     hit = lg_in < 0
     roots, normals = [], []
     for sign in (-1.0, 1.0):
@@ -604,11 +618,14 @@ def trial_success(x, g, plane, cand, draws, opt, units_m, rows=None, others=()):
     if plane is not None:
         low = lowest_corner(g, plane, Rg, tg, opening, np.repeat(width_c, S), back)
         ok &= low >= TABLE_CLEARANCE * units_m
-    for xj in others:
+    for xj in others:                 # each other part checked on the trials still standing (row by row: the same)
+        live = np.flatnonzero(ok)
+        if not len(live):
+            break
         R_j = np.broadcast_to(np.einsum("sij,jk->sik", oR, sq.rotation(xj)), (N, S, 3, 3)).reshape(-1, 3, 3)
         c_j = np.broadcast_to(centre + ot + np.einsum("sij,j->si", oR, xj[8:11] - centre), (N, S, 3)).reshape(-1, 3)
         a_j = np.broadcast_to(xj[0:3] * osz, (N, S, 3)).reshape(-1, 3)
-        ok &= ~blocked_by_part(xj, Rg, tg, opening, g, back, R_j, c_j, a_j)
+        ok[live] = ~blocked_by_part(xj, Rg[live], tg[live], opening[live], g, back, R_j[live], c_j[live], a_j[live])
     return ok.reshape(N, S)
 
 
@@ -665,9 +682,10 @@ def _part_candidates(X, k, g, plane, opt, units_m):
 def _blocked_by_others(X, k, R, t, opening, g, back):
     """(M,) bool: grasps of part k that another part of the stack is in the way of."""
     blocked = np.zeros(len(t), bool)
-    for j in range(len(X)):
-        if j != k:
-            blocked |= blocked_by_part(X[j], R, t, opening, g, back)
+    for j in range(len(X)):           # each other part checked on the grasps still free (row by row: the same)
+        free = np.flatnonzero(~blocked)
+        if j != k and len(free):
+            blocked[free] = blocked_by_part(X[j], R[free], t[free], opening[free], g, back)
     return blocked
 
 
