@@ -353,7 +353,9 @@ def make_candidates(x, g, plane, opt, units_m):
     a, e = x[0:3], np.minimum(x[3:5], E_MAX)
     R_sq, centre = sq.rotation(x), x[8:11]
     rejected = {}
-    cl, width_c, narrowest = _closing_chords(a, e, g, opt, units_m, rejected, _level_directions(R_sq, plane))
+    grid = closing_directions()
+    cl, width_c, narrowest = _closing_chords(np.concatenate([grid, _level_directions(R_sq, plane, grid)]), a, e, g,
+                                             opt, units_m, rejected)
     if cl is None:
         return None, rejected, narrowest
     R, z, y, wc, opening, hz = _approach_frames(cl, width_c, R_sq, a, e, plane, g, opt, units_m)
@@ -372,12 +374,11 @@ def make_candidates(x, g, plane, opt, units_m):
     return cand, rejected, narrowest
 
 
-def _level_directions(R_sq, plane):
+def _level_directions(R_sq, plane, grid):
     """(L, 3) superquadric-frame directions, one in each of its axis planes, that lie level (across the support
-    plane's normal, or world z in the air) and are not already within 2 deg of a ``closing_directions`` one: a
-    round bar lying on the table is closed on level, its fingers equally high, however it is turned about its axis."""
+    plane's normal, or world z in the air) and are not already within 2 deg of one of ``grid`` (K, 3): a round
+    bar lying on the table is closed on level, its fingers equally high, however it is turned about its axis."""
     up = R_sq.T @ (plane[:3] if plane is not None else np.array([0.0, 0.0, 1.0]))
-    grid = closing_directions()
     out = []
     for k in range(3):
         v = np.cross(np.eye(3)[k], up)
@@ -388,13 +389,10 @@ def _level_directions(R_sq, plane):
     return np.array(out).reshape(-1, 3)
 
 
-def _closing_chords(a, e, g, opt, units_m, rejected, level=None):
-    """The closing directions (superquadric frame; ``closing_directions`` and the ``level`` ones) whose central
-    antipodal chord the gripper can close on: (directions (M, 3) or None, chord widths (M,), the narrowest
-    chord); counts the others in ``rejected``."""
-    cl = closing_directions()
-    if level is not None and len(level):
-        cl = np.concatenate([cl, level])
+def _closing_chords(cl, a, e, g, opt, units_m, rejected):
+    """Those of the closing directions ``cl`` (K, 3), superquadric frame, whose central antipodal chord the
+    gripper can close on: (directions (M, 3) or None, chord widths (M,), the narrowest chord); counts the
+    others in ``rejected``."""
     hit, s_lo, s_hi, n_lo, n_hi = line_intersection(np.zeros_like(cl), cl, a, e)
     cos_lo = -np.einsum("ij,ij->i", n_lo, cl)
     cos_hi = np.einsum("ij,ij->i", n_hi, cl)

@@ -667,7 +667,7 @@ def test_a_round_bar_lying_on_the_table_is_closed_on_level_however_it_is_turned(
     assert abs(best["closing"][2]) < 1e-9 and best["quality"] > 0.6             # 0.611 at every turn
     assert judge_record(true_object(truth, TABLE), PANDA, best)["ok"]
     if psi_deg == 11.25:
-        monkeypatch.setattr(G, "_level_directions", lambda R_sq, plane: np.zeros((0, 3)))
+        monkeypatch.setattr(G, "_level_directions", lambda R_sq, plane, grid: np.zeros((0, 3)))
         assert not G.plan_grasps(x, PANDA, TABLE, {"confidence": 0.9}).grasps
 
 
@@ -699,9 +699,9 @@ def test_a_wide_mug_is_held_by_its_handle_short_of_the_body(monkeypatch, seed, v
     conf, X = SUITE_MUGS[(seed, views, placement)]
     X = np.array(X)
     plan = G.plan_grasps(X, PANDA, plane, {"confidence": conf})
-    assert len(plan.grasps) >= 4 and {gr["part"] for gr in plan.grasps} == {1}
-    assert all(judge_record(obj, PANDA, gr)["ok"] for gr in plan.grasps)   # 4 and 10 measured, all held
-    assert plan.grasps[0]["quality"] > 0.6                                # 0.665, 0.703 measured
+    assert len(plan.grasps) >= 8 and {gr["part"] for gr in plan.grasps} == {1}
+    assert all(judge_record(obj, PANDA, gr)["ok"] for gr in plan.grasps)   # 10 and 10 measured, all held
+    assert plan.grasps[0]["quality"] > 0.65                               # 0.681, 0.740 measured
     monkeypatch.setattr(G, "MOVE_BACK", ())
     monkeypatch.setattr(G, "MOVE_SIDE", ())
     assert not G.plan_grasps(X, PANDA, plane, {"confidence": conf}).grasps
@@ -710,7 +710,7 @@ def test_a_wide_mug_is_held_by_its_handle_short_of_the_body(monkeypatch, seed, v
 def test_a_t_handle_lying_on_the_table_is_held_by_its_bar_beside_the_stem(monkeypatch):
     """The suite's T handle 1477 (spent; three views, as reconstructed, confidence 0.25): every grasp across the bar's
     centre closes into the stem, which meets the bar there; slid along the bar by one and a half finger widths
-    (30 mm: the stem's 11 mm and the pad's 20 mm) it clears. Slides of up to three quarters of the pad: nothing."""
+    (30 mm: the stem's 11 mm and the pad's 20 mm) it clears. Slides of up to three quarters of a finger width: nothing."""
     from stages.sim.parts_suite import parts_scene
     from stages.sim.simulate import scene_from_dict
 
