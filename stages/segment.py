@@ -44,6 +44,13 @@ Three methods, each a pure function from image(s) to bool mask(s):
        clutter around (on the multi-part suite's realistic renders the silhouettes
        took half as many background pixels).
 
+    With cameras, ``segment_images`` then checks the views against each other
+    (step 5, :func:`agree_across_views`: a silhouette outside the other views'
+    visual hull is searched for again inside it) and, without backgrounds, their
+    colours (step 6, :func:`agree_in_colour`: views whose silhouettes share little
+    colour each took something else, and are segmented again from the colours
+    every view has near its centre).
+
     With ``background`` images of the empty scene (same camera pose), step 1
     starts from the difference to the background and steps 3-4 use it as well.
     With one view there is no cross-view check (step 2 keeps every cluster).
@@ -862,6 +869,111 @@ def _repair_by_consensus(images, masks, cameras, holes, score, regions, notes=No
     return trial, score_t, regions_t
 
 
+# --- step 6: the silhouettes' colours checked against each other ----------------------------
+
+COLOUR_AGREE = 0.5   # views whose silhouettes share less colour than this (mean over views) took different things
+COLOUR_GAIN = 0.15   # the central colours' silhouettes replace them when they share this much more colour
+CENTRAL = 0.25       # the central ellipse (squared normalised radius: half the image's width and height), as step 1's
+CENTRAL_PIXELS = 3.0  # a colour is in a view's central ellipse with at least this many thumbnail pixels there
+
+
+def colour_agreements(images, masks):
+    """(V,) how much colour each view's silhouette shares with the others': the intersection of its colour
+    histogram (brightness-tolerant, on the 320-pixel image) with the mean of the other views'. One object seen
+    from several sides shares most of its colours (0.69-0.97 on the multi-part suite's realistic renders); views
+    that took different clutter share little (0.1-0.4). Empty or single: zeros."""
+    hists = []
+    for im, m in zip(images, masks):
+        img = _resize_long(im, 320)
+        mm = cv2.resize(np.asarray(m, np.uint8), img.shape[1::-1], interpolation=cv2.INTER_NEAREST) > 0
+        hists.append(_histogram(_colour_bins(img), mm, _WIDE) if mm.any() else None)
+    out = np.zeros(len(hists))
+    for i, h in enumerate(hists):
+        others = [g for j, g in enumerate(hists) if j != i and g is not None]
+        if h is not None and others:
+            out[i] = float(np.minimum(h, sum(others) / len(others)).sum())
+    return out
+
+
+def _counts(bins, weight=None):
+    """Smoothed (brightness-tolerant) colour counts, not normalised ((NC, NC, NI) float64)."""
+    h = np.bincount(bins.ravel(), weights=None if weight is None else np.asarray(weight, np.float64).ravel(),
+                    minlength=_NBINS).reshape(_NC, _NC, _NI)
+    return ndi.gaussian_filter(h.astype(np.float64), _WIDE, mode="constant", truncate=2.5)
+
+
+def central_colours(thumbs):
+    """(NC, NC, NI) per colour, the least over the views of the share of its pixels that lie in the central
+    ellipse; 0 for a colour some view's centre lacks. The cameras look at the object, so its colours are near
+    the centre in every view; a table's or a wall's spread over the whole image, and a clutter piece's colour
+    is near the centre of one view only."""
+    score = None
+    for t in thumbs:
+        bins = _colour_bins(t)
+        inside = _ellipse_r2(*bins.shape) < CENTRAL
+        there = _counts(bins, inside)
+        share = np.where(there >= CENTRAL_PIXELS, there / np.maximum(_counts(bins), 1e-9), 0.0)
+        score = share if score is None else np.minimum(score, share)
+    return score
+
+
+def segment_central_colours(images, holes="fill"):
+    """Silhouettes from the colours every view has near its centre (``central_colours``): in each view the
+    central pixels of the colours scoring at least half the best, the component nearest the centre, grown with
+    the colours those starts share (step 3) and outlined at full resolution (step 4). None when no colour is
+    near every view's centre."""
+    works = [_resize_long(im, 320) for im in images]
+    score = central_colours([_resize_long(w, 160) for w in works])
+    if score is None or score.max() <= 0:
+        return None
+    starts = []
+    for w in works:
+        bins = _colour_bins(w)
+        seed = (score.ravel()[bins] >= 0.5 * score.max()) & (_ellipse_r2(*bins.shape) < CENTRAL)
+        starts.append((bins, _best_component(seed, _centre_prior(*bins.shape)) if seed.any() else seed))
+    if not any(s.any() for _, s in starts):
+        return None
+    fg = sum(_histogram(b, s) for b, s in starts if s.any())
+    fg = fg / fg.sum()
+    masks = []
+    for im, (bins, start) in zip(images, starts):
+        work = _grow(start, bins, None, holes, fg_model=fg) if start.any() else start
+        masks.append(_refine(im, work, None, holes) if work.any() else np.zeros(im.shape[:2], bool))
+    return masks
+
+
+def agree_in_colour(images, masks, cameras=None, holes="fill", names=None):
+    """Step 6: views whose silhouettes share little colour (``colour_agreements`` under COLOUR_AGREE on average)
+    took different things, step 5 cannot mend that when every view is wrong (a thin magenta T handle among
+    clutter, held-out seeds 1669 and 1685: each view took the larger clutter piece beside it, and step 5 made
+    them agree). The views are then segmented again from the colours all of them have near their centre
+    (``segment_central_colours``, then step 5), and those silhouettes kept when they share COLOUR_GAIN more
+    colour and, with cameras, agree with one another as well. Three or more views (two views of one object may
+    show it from sides that share little colour: 0.51 on the confidence suite's two-view scenes). Returns (the
+    masks, None when they are the ones given, else the remarks on the new ones: step 5's on them, then this
+    step's)."""
+    if len(masks) < 3:
+        return masks, None
+    before = colour_agreements(images, masks)
+    if before.mean() >= COLOUR_AGREE:
+        return masks, None
+    redo = segment_central_colours(images, holes)
+    if redo is None:
+        return masks, None
+    notes = []
+    redo = agree_across_views(images, redo, cameras, holes, notes, names)
+    after = colour_agreements(images, redo)
+    if after.mean() < before.mean() + COLOUR_GAIN:
+        return masks, None
+    if cameras is not None and len(masks) >= 3 and len(cameras) == len(masks):
+        if min(view_agreements(redo, cameras)[0]) < min(view_agreements(masks, cameras)[0]) - 0.02:
+            return masks, None
+    notes.append(f"the views' silhouettes shared little colour ({before.mean():.2f}: each took something else) and "
+                 "were segmented again from the colours every view has near its centre (they now share "
+                 f"{after.mean():.2f})")
+    return redo, notes
+
+
 # --- checks ------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -959,7 +1071,12 @@ def segment_images(images, method="auto", options=None, backgrounds=None, names=
 
     if method == "auto":
         masks = segment_auto(images, backgrounds, opts["holes"], tick)
-        masks = agree_across_views(images, masks, cameras, opts["holes"], notes, names)
+        step5 = []
+        masks = agree_across_views(images, masks, cameras, opts["holes"], step5, names)
+        redone = None
+        if backgrounds is None:  # (the difference to an empty scene finds the object without the colours' help)
+            masks, redone = agree_in_colour(images, masks, cameras, opts["holes"], names)
+        notes += step5 if redone is None else redone
     else:
         masks = []
         for i, (name, im) in enumerate(zip(names, images)):

@@ -658,3 +658,87 @@ def test_a_view_the_others_hull_falls_outside_of_is_left_alone(three_views):
     notes = []
     got = agree_across_views(images, [m.copy() for m in exact], [(cam0, turned)] + cams[1:], notes=notes)
     assert all(np.array_equal(a, b) for a, b in zip(got, exact)) and notes == []
+
+
+# --- step 6: the silhouettes' colours checked against each other -------------------------------
+
+@pytest.fixture(scope="module")
+def thin_t_among_clutter():
+    """The multi-part suite's T handle 1669 (magenta, 12-14 mm thick) in the air, three views among clutter
+    (realistic renders, the poses off by 0.2 deg / 0.2 %); (the realistic capture, the exact silhouettes)."""
+    from stages.sim import parts_suite as ps
+
+    real = ps.parts_capture(1669, "realistic", "T handle", 3, "air")
+    return real, ps.parts_capture(1669, "ideal", "T handle", 3, "air").masks
+
+
+def test_views_that_each_took_other_clutter_are_segmented_again_from_the_colours_near_every_centre(
+        thin_t_among_clutter, monkeypatch):
+    """Steps 1-5 took, in every view, a larger clutter piece beside the thin T (a different one in each, so step 5
+    could only make them agree): they share little colour, and the colours every view has near its centre are
+    the T's."""
+    import stages.segment as segment
+    from stages.segment import cameras_of, colour_agreements
+
+    real, exact = thin_t_among_clutter
+    cams = cameras_of(real.views)
+    masks, notes = segment_images(real.images, "auto", cameras=cams)
+    assert [iou(m, e) > 0.94 for m, e in zip(masks, exact)] == [True] * 3   # measured 0.985, 0.968, 0.951
+    assert any("shared little colour (0.19" in n and "near its centre (they now share 0.83)" in n for n in notes)
+    assert colour_agreements(real.images, exact).mean() > 0.8   # the true T's views: 0.76, 0.87, 0.87
+    monkeypatch.setattr(segment, "COLOUR_AGREE", -1.0)   # without step 6
+    before, _ = segment_images(real.images, "auto", cameras=cams)
+    assert max(iou(m, e) for m, e in zip(before, exact)) < 0.01
+    assert colour_agreements(real.images, before).mean() < 0.25
+
+
+def test_views_that_share_their_colours_are_left_alone(three_views):
+    from stages.segment import agree_in_colour, colour_agreements
+
+    images, exact, cams = three_views
+    masks = [m.copy() for m in exact]
+    assert colour_agreements(images, masks).mean() > 0.72   # a grey box's three sides: 0.86, 0.65, 0.75
+    got, notes = agree_in_colour(images, masks, cams)
+    assert got is masks and notes is None
+
+
+def _flat_views(centres, backgrounds, size=(160, 120)):
+    """Uniform-background images, each with its centre square (and its silhouette) of the given colour."""
+    w, h = size
+    images, masks = [], []
+    for c, bg in zip(centres, backgrounds):
+        img = np.empty((h, w, 3), np.uint8)
+        img[:] = bg
+        m = np.zeros((h, w), bool)
+        m[h // 2 - 15:h // 2 + 15, w // 2 - 15:w // 2 + 15] = True
+        img[m] = c
+        images.append(img)
+        masks.append(m)
+    return images, masks
+
+
+def test_the_central_colours_are_those_near_the_centre_of_every_view():
+    """Each view: its own background, a magenta bar across the centre, a clutter square of its own colour beside
+    it and a magenta speck in a corner. Only magenta is near every centre; the backgrounds spread out."""
+    from stages.segment import _colour_bins, central_colours
+
+    magenta, clutter = (150, 30, 170), [(40, 170, 60), (200, 200, 40), (40, 70, 200)]
+    images, _ = _flat_views(clutter, [(60, 60, 60), (120, 110, 100), (30, 80, 40)])
+    for img in images:
+        img[56:64, 40:120] = magenta
+        img[5:9, 5:9] = magenta
+    score = central_colours(images)
+    at_magenta = score.ravel()[_colour_bins(np.array([[magenta]], np.uint8))[0, 0]]
+    assert 0.95 < at_magenta <= 1.0 and at_magenta > score.max() - 0.02   # 0.976: 16 of 656 px in the corner
+    for c in clutter:
+        assert score.ravel()[_colour_bins(np.array([[c]], np.uint8))[0, 0]] == 0   # one view's centre only
+
+
+def test_silhouettes_that_share_no_colour_are_kept_when_no_colour_is_near_every_centre():
+    from stages.segment import agree_in_colour, colour_agreements
+
+    images, masks = _flat_views([(40, 170, 60), (200, 200, 40), (40, 70, 200)],
+                                [(60, 60, 60), (120, 110, 100), (30, 80, 40)])
+    assert colour_agreements(images, masks).max() < 0.1
+    got, notes = agree_in_colour(images, masks)
+    assert got is masks and notes is None
