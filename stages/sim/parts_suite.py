@@ -54,7 +54,9 @@ final method: spent (session 31 looked at its stools and tuned the thinning and 
 hammer's segmentation and at realistic hammers); :data:`FOURTEENTH_HELD_OUT_SEEDS` those of session 32's final
 method: spent (session 33 read the candidates recorded for its scenes under the targets);
 :data:`FIFTEENTH_HELD_OUT_SEEDS` those of session 33's final method: spent (session 34 replayed the grasp
-planner on its recorded reconstructions and looked at its mugs' grasps).
+planner on its recorded reconstructions and looked at its mugs' grasps); :data:`SIXTEENTH_HELD_OUT_SEEDS` those of
+session 34's final method: spent (its realistic failures were looked at, and session 35 surveyed step 6 of
+``segment auto`` on its segmentations).
 """
 
 from __future__ import annotations
@@ -75,7 +77,7 @@ PLACEMENTS = ("table", "air")
 CONDITIONS = ("ideal", "realistic")
 VIEW_COUNTS = (3, 5)
 TUNING_SEEDS = tuple(range(0, 16))
-HELD_OUT_SEEDS = tuple(range(1650, 1698))
+HELD_OUT_SEEDS = tuple(range(1750, 1798))
 FIRST_HELD_OUT_SEEDS = tuple(range(300, 348))
 SECOND_HELD_OUT_SEEDS = tuple(range(350, 398))
 THIRD_HELD_OUT_SEEDS = tuple(range(450, 498))
@@ -91,6 +93,7 @@ TWELFTH_HELD_OUT_SEEDS = tuple(range(1250, 1298))
 THIRTEENTH_HELD_OUT_SEEDS = tuple(range(1350, 1398))
 FOURTEENTH_HELD_OUT_SEEDS = tuple(range(1450, 1498))
 FIFTEENTH_HELD_OUT_SEEDS = tuple(range(1550, 1598))
+SIXTEENTH_HELD_OUT_SEEDS = tuple(range(1650, 1698))
 SIZE_RANGE_M = (0.08, 0.30)          # the object's largest dimension
 TABLE_PLANE = (0.0, 0.0, 1.0, 0.0)   # the table z = 0, object above it
 SEED_BASE = 70_000                   # this suite's random streams, apart from the realistic suite's
