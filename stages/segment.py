@@ -880,7 +880,7 @@ CENTRAL_PIXELS = 3.0  # a colour is in a view's central ellipse with at least th
 def colour_agreements(images, masks):
     """(V,) how much colour each view's silhouette shares with the others': the intersection of its colour
     histogram (brightness-tolerant, on the 320-pixel image) with the mean of the other views'. One object seen
-    from several sides shares most of its colours (0.69-0.97 on the multi-part suite's realistic renders); views
+    from several sides shares most of its colours (0.69-0.96 on the multi-part suite's realistic renders); views
     that took different clutter share little (0.1-0.4). Empty or single: zeros."""
     hists = []
     for im, m in zip(images, masks):
