@@ -187,12 +187,16 @@ CLOTH_IN_RECIPE = {"templeSR0001.png", "templeSR0002.png", "templeSR0011.png"}
 @pytest.mark.slow
 @pytest.mark.parametrize("dataset", ["dinoSparseRing", "templeSparseRing"])
 def test_auto_agrees_with_the_middlebury_recipe(shared_data, dataset):
+    from stages.segment import colour_agreements
+
     files = sorted((shared_data / "middlebury" / dataset).glob("*.png"))
     assert len(files) == 16
     images = [cv2.imread(str(f)) for f in files]
     # real objects with see-through gaps (the temple's columns): keep holes, and
     # grow the silhouettes as the recipe does so like is compared with like
-    masks, _ = segment_images(images, "auto", {"holes": "keep", "dilate": 10, "erode": 7})
+    masks, notes = segment_images(images, "auto", {"holes": "keep", "dilate": 10, "erode": 7})
+    # one real object in every view shares its colours far above step 6's 0.5 (dino 0.83, temple 0.87)
+    assert colour_agreements(images, masks).mean() > 0.8 and not any("shared little colour" in n for n in notes)
     for f, image, mask in zip(files, images, masks):
         ref = recipe(image)
         n, lab, stats, _ = cv2.connectedComponentsWithStats(ref.astype(np.uint8))
