@@ -945,7 +945,7 @@ def segment_central_colours(images, holes="fill"):
 def agree_in_colour(images, masks, cameras=None, holes="fill", names=None):
     """Step 6: views whose silhouettes share little colour (``colour_agreements`` under COLOUR_AGREE on average)
     took different things, step 5 cannot mend that when every view is wrong (a thin magenta T handle among
-    clutter, held-out seeds 1669 and 1685: each view took the larger clutter piece beside it, and step 5 made
+    clutter, the multi-part suite's seeds 1669 and 1685: each view took the larger clutter piece beside it, and step 5 made
     them agree). The views are then segmented again from the colours all of them have near their centre
     (``segment_central_colours``, then step 5), and those silhouettes kept when they share COLOUR_GAIN more
     colour and, with cameras, agree with one another as well. Three or more views (two views of one object may
@@ -965,7 +965,7 @@ def agree_in_colour(images, masks, cameras=None, holes="fill", names=None):
     after = colour_agreements(images, redo)
     if after.mean() < before.mean() + COLOUR_GAIN:
         return masks, None
-    if cameras is not None and len(masks) >= 3 and len(cameras) == len(masks):
+    if cameras is not None and len(cameras) == len(masks):
         if min(view_agreements(redo, cameras)[0]) < min(view_agreements(masks, cameras)[0]) - 0.02:
             return masks, None
     notes.append(f"the views' silhouettes shared little colour ({before.mean():.2f}: each took something else) and "

@@ -739,10 +739,10 @@ def test_the_central_colours_are_those_near_the_centre_of_every_view():
 
 
 def test_silhouettes_that_share_no_colour_are_kept_when_no_colour_is_near_every_centre():
-    from stages.segment import agree_in_colour, colour_agreements
+    from stages.segment import agree_in_colour, colour_agreements, segment_central_colours
 
     images, masks = _flat_views([(40, 170, 60), (200, 200, 40), (40, 70, 200)],
                                 [(60, 60, 60), (120, 110, 100), (30, 80, 40)])
-    assert colour_agreements(images, masks).max() < 0.1
+    assert colour_agreements(images, masks).max() < 0.1 and segment_central_colours(images) is None
     got, notes = agree_in_colour(images, masks)
     assert got is masks and notes is None
