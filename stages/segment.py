@@ -269,11 +269,16 @@ def _colour_bins(img):
     return _LUT[img[..., 0] >> 3, img[..., 1] >> 3, img[..., 2] >> 3]
 
 
-def _histogram(bins, weight=None, sigma=0.7):
-    """Smoothed, normalised colour histogram ((NC, NC, NI) float64)."""
+def _counts(bins, weight=None, sigma=0.7):
+    """Smoothed colour counts, not normalised ((NC, NC, NI) float64)."""
     h = np.bincount(bins.ravel(), weights=None if weight is None else np.asarray(weight, np.float64).ravel(),
                     minlength=_NBINS).reshape(_NC, _NC, _NI)
-    h = ndi.gaussian_filter(h.astype(np.float64), sigma, mode="constant", truncate=2.5)
+    return ndi.gaussian_filter(h.astype(np.float64), sigma, mode="constant", truncate=2.5)
+
+
+def _histogram(bins, weight=None, sigma=0.7):
+    """Smoothed, normalised colour histogram ((NC, NC, NI) float64)."""
+    h = _counts(bins, weight, sigma)
     s = h.sum()
     return h / s if s > 0 else h
 
@@ -895,13 +900,6 @@ def colour_agreements(images, masks):
     return out
 
 
-def _counts(bins, weight=None):
-    """Smoothed (brightness-tolerant) colour counts, not normalised ((NC, NC, NI) float64)."""
-    h = np.bincount(bins.ravel(), weights=None if weight is None else np.asarray(weight, np.float64).ravel(),
-                    minlength=_NBINS).reshape(_NC, _NC, _NI)
-    return ndi.gaussian_filter(h.astype(np.float64), _WIDE, mode="constant", truncate=2.5)
-
-
 def central_colours(thumbs):
     """(NC, NC, NI) per colour, the least over the views of the share of its pixels that lie in the central
     ellipse; 0 for a colour some view's centre lacks. The cameras look at the object, so its colours are near
@@ -911,8 +909,8 @@ def central_colours(thumbs):
     for t in thumbs:
         bins = _colour_bins(t)
         inside = _ellipse_r2(*bins.shape) < CENTRAL
-        there = _counts(bins, inside)
-        share = np.where(there >= CENTRAL_PIXELS, there / np.maximum(_counts(bins), 1e-9), 0.0)
+        there = _counts(bins, inside, _WIDE)
+        share = np.where(there >= CENTRAL_PIXELS, there / np.maximum(_counts(bins, None, _WIDE), 1e-9), 0.0)
         score = share if score is None else np.minimum(score, share)
     return score
 
