@@ -307,6 +307,9 @@ def _ellipse_r2(h, w):
     return ((xx - (w - 1) / 2) / (w / 2)) ** 2 + ((yy - (h - 1) / 2) / (h / 2)) ** 2
 
 
+CENTRAL = 0.25   # the central ellipse (squared normalised radius: half the image's width and height)
+
+
 def _centre_prior(h, w):
     return np.exp(-_ellipse_r2(h, w) / (2 * 0.4 ** 2)).astype(np.float32)
 
@@ -334,13 +337,13 @@ def _initial_region(thumb, background=None):
             gc[core] = cv2.GC_PR_FGD
             gc[d < sigma] = cv2.GC_BGD
         else:
-            gc[r2 < 0.25] = cv2.GC_PR_FGD
+            gc[r2 < CENTRAL] = cv2.GC_PR_FGD
     else:
-        gc[r2 < 0.25] = cv2.GC_PR_FGD  # the central ellipse, half the image's width and height
+        gc[r2 < CENTRAL] = cv2.GC_PR_FGD  # the central ellipse
     gc[0, :] = gc[-1, :] = cv2.GC_BGD
     gc[:, 0] = gc[:, -1] = cv2.GC_BGD
     if not (gc == cv2.GC_PR_FGD).any() or not np.isin(gc, (cv2.GC_BGD, cv2.GC_PR_BGD)).any():
-        return r2 < 0.25
+        return r2 < CENTRAL
     cv2.setRNGSeed(0x5EED)  # GrabCut initialises its colour models with OpenCV's random generator
     cv2.grabCut(thumb, gc, None, np.zeros((1, 65)), np.zeros((1, 65)), 3, cv2.GC_INIT_WITH_MASK)
     region = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
@@ -691,14 +694,19 @@ def view_agreements(masks, cameras):
     return [agreement(m, r) for m, r in zip(masks, regions)], regions
 
 
+def _view_colours(image, mask):
+    """The brightness-tolerant colour histogram of ``mask``'s pixels on the 320-pixel image, or None if empty."""
+    img = _resize_long(image, 320)
+    m = cv2.resize(np.asarray(mask, np.uint8), img.shape[1::-1], interpolation=cv2.INTER_NEAREST) > 0
+    return _histogram(_colour_bins(img), m, _WIDE) if m.any() else None
+
+
 def _object_colours(images, masks, views):
     """The colour histogram of the object as ``views`` see it (their masked pixels)."""
     total = None
     for i in views:
-        img = _resize_long(images[i], 320)
-        m = cv2.resize(masks[i].astype(np.uint8), img.shape[1::-1], interpolation=cv2.INTER_NEAREST) > 0
-        if m.any():
-            h = _histogram(_colour_bins(img), m, _WIDE)
+        h = _view_colours(images[i], masks[i])
+        if h is not None:
             total = h if total is None else total + h
     return None if total is None else total / total.sum()
 
@@ -878,7 +886,6 @@ def _repair_by_consensus(images, masks, cameras, holes, score, regions, notes=No
 
 COLOUR_AGREE = 0.5   # views whose silhouettes share less colour than this (mean over views) took different things
 COLOUR_GAIN = 0.15   # the central colours' silhouettes replace them when they share this much more colour
-CENTRAL = 0.25       # the central ellipse (squared normalised radius: half the image's width and height), as step 1's
 CENTRAL_PIXELS = 3.0  # a colour is in a view's central ellipse with at least this many thumbnail pixels there
 
 
@@ -887,11 +894,7 @@ def colour_agreements(images, masks):
     histogram (brightness-tolerant, on the 320-pixel image) with the mean of the other views'. One object seen
     from several sides shares most of its colours (0.69-0.96 on the multi-part suite's realistic renders); views
     that took different clutter share little (0.1-0.4). Empty or single: zeros."""
-    hists = []
-    for im, m in zip(images, masks):
-        img = _resize_long(im, 320)
-        mm = cv2.resize(np.asarray(m, np.uint8), img.shape[1::-1], interpolation=cv2.INTER_NEAREST) > 0
-        hists.append(_histogram(_colour_bins(img), mm, _WIDE) if mm.any() else None)
+    hists = [_view_colours(im, m) for im, m in zip(images, masks)]
     out = np.zeros(len(hists))
     for i, h in enumerate(hists):
         others = [g for j, g in enumerate(hists) if j != i and g is not None]
