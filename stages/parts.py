@@ -1008,6 +1008,46 @@ def _thin(best, masks, views, silhouettes, opt, refine_options, plane, tried, fi
     return best
 
 
+# the relocation moves a part while the thinned best still misses the views by this many times --parts-gain-abs
+RELOCATE_MISS = 3.0
+RELOCATE_TRIES = 2
+# ... and has at least this many parts: a leg on a ghost is one of several like it (the spent stools); the realistic
+# drills, hammers and T handles of three parts that missed the views by as much had their pose error moved about
+RELOCATE_LEAST = 4
+
+
+def _relocate(best, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields):
+    """After the thinning: while the best (RELOCATE_LEAST parts or more) still misses the views by RELOCATE_MISS times the
+    absolute margin, its part the silhouettes miss least is moved to where they show what the others leave
+    unexplained (``seen_grow_start`` on the rest), the union refined from there and weighed by the rule (the
+    same number of parts agreeing better, or fewer as well), at most RELOCATE_TRIES times; once a part has moved,
+    parts are grown where the views still show them (``_seen_grow``). Three views leave a stool's legs ambiguous,
+    and the search may settle a leg on a ghost of the hull, where every view sees it against the seat or another
+    leg, while a true leg stands bare in the views, and a part grown at the bare leg beside the ghost falls short
+    of the rule's margin (a stool from three views in the air, exact silhouettes, spent seed 1759: seat and three
+    legs, one a ghost, disagreeing by 0.066, union IoU 0.53; the ghost moved to the bare leg and then the last leg
+    grown, five parts at 0.0065, IoU 0.91). Returns the best."""
+    moved = best
+    for _ in range(RELOCATE_TRIES):
+        X = moved[0]
+        if len(X) < RELOCATE_LEAST or moved[1] < RELOCATE_MISS * opt.gain_abs:
+            break
+        subset = SubsetDisagreement(X, masks, views)
+        j = int(np.argmin([subset([i for i in range(len(X)) if i != j]) for j in range(len(X))]))
+        X0 = seen_grow_start(np.delete(X, j, axis=0), hull, masks, views)
+        if X0 is None:
+            break
+        ek, _, Xn, bk = _best_start([("relocated", X0)], len(X0), masks, views, silhouettes, opt, refine_options,
+                                    plane, None, tried, fields)
+        new = rule_step(moved, (Xn, ek, bk), opt, None, 0, fewer_slack=0.25 * opt.gain_abs)[0]
+        if new is moved:
+            break
+        moved = new
+    if moved is best:
+        return best
+    return _seen_grow(moved, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields)
+
+
 # a part whose cross-section ended this near a diamond (e2 -> 2; the union's bound is _E_MAX) may be a square turned
 # by 45 deg: the one-part refinement's classic wrong minimum (refine._retry_candidates, from e2 > 1.2) is a union's
 # part's too. A stool from three views in the air (spent seed 1351, exact silhouettes): its seat ended a diamond at
@@ -1044,8 +1084,9 @@ def _turn_diamonds(best, masks, views, silhouettes, opt, refine_options, plane, 
 def _after_search(best, partitions, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields,
                   camera_sigma, forced=None):
     """After the search over K, auto: the over-cut where a cut jumped (``_over_cut``), then parts grown where the
-    views show them (``_seen_grow``), then the best thinned (``_thin``) and its diamonds turned (``_turn_diamonds``);
-    forced (``--parts N``): the diamonds of its N parts turned. Returns the best."""
+    views show them (``_seen_grow``), then the best thinned (``_thin``), a part it needs least moved where the views
+    show what it lacks (``_relocate``) and its diamonds turned (``_turn_diamonds``); forced (``--parts N``): the
+    diamonds of its N parts turned. Returns the best."""
     if forced:
         return (_turn_diamonds(best, masks, views, silhouettes, opt, refine_options, plane, tried, fields, forced)
                 if len(best[0]) == forced else best)
@@ -1054,6 +1095,7 @@ def _after_search(best, partitions, hull, masks, views, silhouettes, opt, refine
                          camera_sigma)
     best = _seen_grow(best, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields)
     best = _thin(best, masks, views, silhouettes, opt, refine_options, plane, tried, fields)
+    best = _relocate(best, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields)
     return _turn_diamonds(best, masks, views, silhouettes, opt, refine_options, plane, tried, fields)
 
 

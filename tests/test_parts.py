@@ -904,6 +904,31 @@ def test_a_stools_ghost_legs_are_thinned_away():
     assert union_iou(res.parts, cap.scene.solid, lo, hi) > 0.93
 
 
+
+@pytest.mark.slow
+def test_a_stools_leg_on_a_ghost_is_moved_to_the_leg_the_views_show(monkeypatch):
+    """A stool in the air from three views, exact silhouettes (the suite's seed 1759, spent): the search, thinned,
+    left the seat and three legs, one of them on a ghost of the hull (every view sees it against the seat or a
+    leg) while a true leg stood bare: disagreement 0.066, union IoU 0.534. The part the views need least moved
+    to what they leave unexplained (0.055), then the last leg grown: five parts at 0.0065, union IoU 0.915
+    measured."""
+    from stages import parts as parts_module
+    from stages.sim import parts_suite as ps
+
+    cap = ps.parts_capture(1759, "ideal", "stool", 3, "air")
+    lo = cap.scene.solid.mesh(24)[0].min(axis=0) - 0.02
+    hi = cap.scene.solid.mesh(24)[0].max(axis=0) + 0.02
+    res = reconstruct_viewset(cap.views, ReconstructOptions(support_plane=cap.support_plane), masks=cap.masks)
+    tried = res.parts_info["tried"]
+    moved = [i for i, t in enumerate(tried) if t.get("start") == "relocated"]
+    assert moved and tried[moved[0]]["parts"] == 4
+    assert any(t.get("start") == "seen grow" and t["disagreement"] < 0.01 for t in tried[moved[0]:])
+    assert len(res.parts) == cap.doc["suite"]["parts"] == 5
+    assert union_iou(res.parts, cap.scene.solid, lo, hi) > 0.89
+    monkeypatch.setattr(parts_module, "RELOCATE_TRIES", 0)
+    res = reconstruct_viewset(cap.views, ReconstructOptions(support_plane=cap.support_plane), masks=cap.masks)
+    assert len(res.parts) == 4 and union_iou(res.parts, cap.scene.solid, lo, hi) < 0.6
+
 @pytest.mark.slow
 def test_a_hull_just_past_the_gate_needs_twice_the_margin(monkeypatch):
     """A standing cylinder among clutter, segmented (tests/test_grasp.py's grasp scene). Its carved hull was
