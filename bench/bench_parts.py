@@ -141,7 +141,7 @@ SEED_SETS = {"tuning": ps.TUNING_SEEDS, "held-out": ps.HELD_OUT_SEEDS, "first-he
              "tenth-held-out": ps.TENTH_HELD_OUT_SEEDS, "eleventh-held-out": ps.ELEVENTH_HELD_OUT_SEEDS,
              "twelfth-held-out": ps.TWELFTH_HELD_OUT_SEEDS, "thirteenth-held-out": ps.THIRTEENTH_HELD_OUT_SEEDS,
              "fourteenth-held-out": ps.FOURTEENTH_HELD_OUT_SEEDS, "fifteenth-held-out": ps.FIFTEENTH_HELD_OUT_SEEDS,
-             "sixteenth-held-out": ps.SIXTEENTH_HELD_OUT_SEEDS}
+             "sixteenth-held-out": ps.SIXTEENTH_HELD_OUT_SEEDS, "seventeenth-held-out": ps.SEVENTEENTH_HELD_OUT_SEEDS}
 
 
 # --- scoring -----------------------------------------------------------------------------------
@@ -530,13 +530,13 @@ def _call_pair(fn, a):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", default="tuning", help="tuning (0-15), held-out (1750-1797), first-held-out "
+    ap.add_argument("--seeds", default="tuning", help="tuning (0-15), held-out (1850-1897), first-held-out "
                     "(300-347), second-held-out (350-397), fourth-held-out (500-547; these three since looked at), "
                     "third-held-out (450-497), fifth-held-out (550-597), sixth-held-out (650-697), "
                     "seventh-held-out (750-797), eighth-held-out (850-897), ninth-held-out (950-997), "
                     "tenth-held-out (1050-1097), eleventh-held-out (1150-1197), twelfth-held-out (1250-1297), "
                     "thirteenth-held-out (1350-1397), fourteenth-held-out (1450-1497), fifteenth-held-out (1550-1597), "
-                    "sixteenth-held-out (1650-1697; these thirteen spent), "
+                    "sixteenth-held-out (1650-1697), seventeenth-held-out (1750-1797; these fourteen spent), "
                     "or a list such as 450-453,460 (bench/parts_seeds.md)")
     ap.add_argument("--limit", type=int, default=None, help="only the first N seeds of the set")
     ap.add_argument("--conditions", type=parse_conditions, default=parse_conditions("all"),

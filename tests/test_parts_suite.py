@@ -43,7 +43,7 @@ def test_every_named_family_is_there():
                   ps.SEVENTH_HELD_OUT_SEEDS, ps.EIGHTH_HELD_OUT_SEEDS,
                   ps.NINTH_HELD_OUT_SEEDS, ps.TENTH_HELD_OUT_SEEDS, ps.ELEVENTH_HELD_OUT_SEEDS,
                   ps.TWELFTH_HELD_OUT_SEEDS, ps.THIRTEENTH_HELD_OUT_SEEDS, ps.FOURTEENTH_HELD_OUT_SEEDS,
-                  ps.FIFTEENTH_HELD_OUT_SEEDS, ps.SIXTEENTH_HELD_OUT_SEEDS):
+                  ps.FIFTEENTH_HELD_OUT_SEEDS, ps.SIXTEENTH_HELD_OUT_SEEDS, ps.SEVENTEENTH_HELD_OUT_SEEDS):
         assert not set(spent) & set(ps.HELD_OUT_SEEDS)
 
 

@@ -56,7 +56,8 @@ method: spent (session 33 read the candidates recorded for its scenes under the 
 :data:`FIFTEENTH_HELD_OUT_SEEDS` those of session 33's final method: spent (session 34 replayed the grasp
 planner on its recorded reconstructions and looked at its mugs' grasps); :data:`SIXTEENTH_HELD_OUT_SEEDS` those of
 session 34's final method: spent (its realistic failures were looked at, and session 35 surveyed step 6 of
-``segment auto`` on its segmentations).
+``segment auto`` on its segmentations); :data:`SEVENTEENTH_HELD_OUT_SEEDS` those of session 35's final method: spent
+(its segmentations surveyed and a few scenes looked at; session 36 measured the relocation on its stools).
 """
 
 from __future__ import annotations
@@ -77,7 +78,7 @@ PLACEMENTS = ("table", "air")
 CONDITIONS = ("ideal", "realistic")
 VIEW_COUNTS = (3, 5)
 TUNING_SEEDS = tuple(range(0, 16))
-HELD_OUT_SEEDS = tuple(range(1750, 1798))
+HELD_OUT_SEEDS = tuple(range(1850, 1898))
 FIRST_HELD_OUT_SEEDS = tuple(range(300, 348))
 SECOND_HELD_OUT_SEEDS = tuple(range(350, 398))
 THIRD_HELD_OUT_SEEDS = tuple(range(450, 498))
@@ -94,6 +95,7 @@ THIRTEENTH_HELD_OUT_SEEDS = tuple(range(1350, 1398))
 FOURTEENTH_HELD_OUT_SEEDS = tuple(range(1450, 1498))
 FIFTEENTH_HELD_OUT_SEEDS = tuple(range(1550, 1598))
 SIXTEENTH_HELD_OUT_SEEDS = tuple(range(1650, 1698))
+SEVENTEENTH_HELD_OUT_SEEDS = tuple(range(1750, 1798))
 SIZE_RANGE_M = (0.08, 0.30)          # the object's largest dimension
 TABLE_PLANE = (0.0, 0.0, 1.0, 0.0)   # the table z = 0, object above it
 SEED_BASE = 70_000                   # this suite's random streams, apart from the realistic suite's
