@@ -929,6 +929,34 @@ def test_a_stools_leg_on_a_ghost_is_moved_to_the_leg_the_views_show(monkeypatch)
     res = reconstruct_viewset(cap.views, ReconstructOptions(support_plane=cap.support_plane), masks=cap.masks)
     assert len(res.parts) == 4 and union_iou(res.parts, cap.scene.solid, lo, hi) < 0.6
 
+
+def test_the_relocation_leaves_a_union_of_three_parts_as_it_is(monkeypatch):
+    """Three parts missing the views by ten times the margin are not relocated (on the spent 1650-1697 the
+    relocation had moved parts of realistic drills, hammers and T handles of three parts about their pose error,
+    none up by more than 0.01); four are: the views are asked which part they need least and what the others
+    leave unexplained (here nothing, so the best stays)."""
+    from stages import parts as parts_module
+
+    asked = []
+
+    class Subset:
+        def __init__(self, X, masks, views):
+            asked.append(len(X))
+
+        def __call__(self, keep):
+            return float(len(keep))
+
+    monkeypatch.setattr(parts_module, "SubsetDisagreement", Subset)
+    monkeypatch.setattr(parts_module, "seen_grow_start", lambda X, hull, masks, views: asked.append(len(X)))
+    X = np.array([sq.from_pose([0.02, 0.02, 0.05], [0.5, 0.5], np.eye(3), [0.1 * j, 0.0, 0.5]) for j in range(4)])
+    tried = parts_module._Trials()
+    for best in ((X[:3], 10 * PartsOptions().gain_abs, 0.0), (X, 0.9 * parts_module.RELOCATE_MISS * PartsOptions().gain_abs, 0.0)):
+        assert parts_module._relocate(best, None, [], [], [], PartsOptions(), None, None, tried, None) is best
+    assert not asked and not tried
+    best = (X, 10 * PartsOptions().gain_abs, 0.0)
+    assert parts_module._relocate(best, None, [], [], [], PartsOptions(), None, None, tried, None) is best
+    assert asked == [4, 3] and not tried
+
 @pytest.mark.slow
 def test_a_hull_just_past_the_gate_needs_twice_the_margin(monkeypatch):
     """A standing cylinder among clutter, segmented (tests/test_grasp.py's grasp scene). Its carved hull was
