@@ -1010,9 +1010,10 @@ def _thin(best, masks, views, silhouettes, opt, refine_options, plane, tried, fi
 
 # the relocation moves a part while the thinned best still misses the views by this many times --parts-gain-abs
 RELOCATE_MISS = 3.0
-RELOCATE_TRIES = 2
-# ... and has at least this many parts: a leg on a ghost is one of several like it (the spent stools); the realistic
-# drills, hammers and T handles of three parts that missed the views by as much had their pose error moved about
+RELOCATE_TRIES = 2   # parts moved at most, one at a time
+# ... and has at least this many parts: a leg on a ghost is one of several like it (the spent stools); on 24 realistic
+# drills, hammers, T handles and a bottle of three parts (spent 1650-1697), whose misfit is pose error, it had moved
+# parts in 6 (2 up by 0.001 and 0.010, 4 down by up to 0.018)
 RELOCATE_LEAST = 4
 
 

@@ -932,8 +932,8 @@ def test_a_stools_leg_on_a_ghost_is_moved_to_the_leg_the_views_show(monkeypatch)
 
 def test_the_relocation_leaves_a_union_of_three_parts_as_it_is(monkeypatch):
     """Three parts missing the views by ten times the margin are not relocated (on the spent 1650-1697 the
-    relocation had moved parts of realistic drills, hammers and T handles of three parts about their pose error,
-    none up by more than 0.01); four are: the views are asked which part they need least and what the others
+    relocation, tried on 24 realistic unions of three parts whose misfit is pose error, moved 6: 2 up by 0.010 at
+    most, 4 down by up to 0.018); four are: the views are asked which part they need least and what the others
     leave unexplained (here nothing, so the best stays)."""
     from stages import parts as parts_module
 
