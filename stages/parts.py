@@ -1018,8 +1018,8 @@ RELOCATE_LEAST = 4
 
 
 def _relocate(best, hull, masks, views, silhouettes, opt, refine_options, plane, tried, fields):
-    """After the thinning: while the best (RELOCATE_LEAST parts or more) still misses the views by RELOCATE_MISS times the
-    absolute margin, its part the silhouettes miss least is moved to where they show what the others leave
+    """After the thinning: while the best (RELOCATE_LEAST parts or more) still misses the views by RELOCATE_MISS
+    times the absolute margin, its part the silhouettes miss least is moved to where they show what the others leave
     unexplained (``seen_grow_start`` on the rest), the union refined from there and weighed by the rule (the
     same number of parts agreeing better, or fewer as well), at most RELOCATE_TRIES times; once a part has moved,
     parts are grown where the views still show them (``_seen_grow``). Three views leave a stool's legs ambiguous,
@@ -1034,8 +1034,8 @@ def _relocate(best, hull, masks, views, silhouettes, opt, refine_options, plane,
         if len(X) < RELOCATE_LEAST or moved[1] < RELOCATE_MISS * opt.gain_abs:
             break
         subset = SubsetDisagreement(X, masks, views)
-        j = int(np.argmin([subset([i for i in range(len(X)) if i != j]) for j in range(len(X))]))
-        X0 = seen_grow_start(np.delete(X, j, axis=0), hull, masks, views)
+        bare = [subset([i for i in range(len(X)) if i != j]) for j in range(len(X))]   # each part dropped
+        X0 = seen_grow_start(np.delete(X, int(np.argmin(bare)), axis=0), hull, masks, views)
         if X0 is None:
             break
         ek, _, Xn, bk = _best_start([("relocated", X0)], len(X0), masks, views, silhouettes, opt, refine_options,

@@ -904,7 +904,6 @@ def test_a_stools_ghost_legs_are_thinned_away():
     assert union_iou(res.parts, cap.scene.solid, lo, hi) > 0.93
 
 
-
 @pytest.mark.slow
 def test_a_stools_leg_on_a_ghost_is_moved_to_the_leg_the_views_show(monkeypatch):
     """A stool in the air from three views, exact silhouettes (the suite's seed 1759, spent): the search, thinned,
@@ -950,12 +949,14 @@ def test_the_relocation_leaves_a_union_of_three_parts_as_it_is(monkeypatch):
     monkeypatch.setattr(parts_module, "seen_grow_start", lambda X, hull, masks, views: asked.append(len(X)))
     X = np.array([sq.from_pose([0.02, 0.02, 0.05], [0.5, 0.5], np.eye(3), [0.1 * j, 0.0, 0.5]) for j in range(4)])
     tried = parts_module._Trials()
-    for best in ((X[:3], 10 * PartsOptions().gain_abs, 0.0), (X, 0.9 * parts_module.RELOCATE_MISS * PartsOptions().gain_abs, 0.0)):
+    margin = PartsOptions().gain_abs
+    for best in ((X[:3], 10 * margin, 0.0), (X, 0.9 * parts_module.RELOCATE_MISS * margin, 0.0)):
         assert parts_module._relocate(best, None, [], [], [], PartsOptions(), None, None, tried, None) is best
     assert not asked and not tried
-    best = (X, 10 * PartsOptions().gain_abs, 0.0)
+    best = (X, 10 * margin, 0.0)
     assert parts_module._relocate(best, None, [], [], [], PartsOptions(), None, None, tried, None) is best
     assert asked == [4, 3] and not tried
+
 
 @pytest.mark.slow
 def test_a_hull_just_past_the_gate_needs_twice_the_margin(monkeypatch):
