@@ -806,10 +806,16 @@ class SubsetDisagreement:
 
     def __init__(self, X, masks, views, k=256):
         self.views = [_part_projections(X, m, v.camera, v.world_from_camera, k) for m, v in zip(masks, views)]
+        self.count = len(np.atleast_2d(X))
 
     def __call__(self, keep):
         return float(np.mean([1.0 if pc is None else 1.0 - _iou(pc[0][keep].any(axis=0), pc[1])
                               for pc in self.views]))
+
+    def each_dropped(self):
+        """(K,) the disagreement of the parts without each one in turn (the thinning and the relocation take the
+        parts the silhouettes miss least from it)."""
+        return [self([i for i in range(self.count) if i != j]) for j in range(self.count)]
 
 
 def bic(residuals_px, n_params, scale_px=1.0):
@@ -993,8 +999,7 @@ def _thin(best, masks, views, silhouettes, opt, refine_options, plane, tried, fi
     e0 = best[1]
     while len(best[0]) >= 3:
         X = best[0]
-        subset = SubsetDisagreement(X, masks, views)
-        bare = [subset([i for i in range(len(X)) if i != j]) for j in range(len(X))]
+        bare = SubsetDisagreement(X, masks, views).each_dropped()
         order = np.argsort(bare, kind="stable")[:THIN_TRIES]
         starts = [("thinned", np.delete(X, j, axis=0)) for j in order]
         n = len(tried)
@@ -1033,8 +1038,7 @@ def _relocate(best, hull, masks, views, silhouettes, opt, refine_options, plane,
         X = moved[0]
         if len(X) < RELOCATE_LEAST or moved[1] < RELOCATE_MISS * opt.gain_abs:
             break
-        subset = SubsetDisagreement(X, masks, views)
-        bare = [subset([i for i in range(len(X)) if i != j]) for j in range(len(X))]   # each part dropped
+        bare = SubsetDisagreement(X, masks, views).each_dropped()
         X0 = seen_grow_start(np.delete(X, int(np.argmin(bare)), axis=0), hull, masks, views)
         if X0 is None:
             break

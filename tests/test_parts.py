@@ -941,9 +941,10 @@ def test_the_relocation_leaves_a_union_of_three_parts_as_it_is(monkeypatch):
     class Subset:
         def __init__(self, X, masks, views):
             asked.append(len(X))
+            self.count = len(X)
 
-        def __call__(self, keep):
-            return float(len(keep))
+        def each_dropped(self):
+            return [0.0] * self.count
 
     monkeypatch.setattr(parts_module, "SubsetDisagreement", Subset)
     monkeypatch.setattr(parts_module, "seen_grow_start", lambda X, hull, masks, views: asked.append(len(X)))
